@@ -1,0 +1,199 @@
+"""INRIA 3DGS .ply files, as ns-export writes them and SuperSplat / the INRIA viewer read them.
+
+Vertex properties (float32): x y z, nx ny nz (zeros), f_dc_0..2, f_rest_0..3K-1 (channel-major:
+f_rest_{c*K + k} is coefficient k of colour channel c), opacity (logit), scale_0..2 (log),
+rot_0..3 (wxyz). Maps with degree-0 colour may instead carry uchar red green blue.
+
+Per-Gaussian semantic features travel in extra columns `feat_0..feat_{D-1}` (float32), with
+the encoder named in a header comment `siren_ns_encoder <name>`; viewers ignore both.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from siren_ns.gaussians import GaussianMap, sh_degree_of
+from siren_ns.io.atomic import atomic_path
+from siren_ns.io.errors import MapReadError
+
+SH_C0 = 0.28209479177387814
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+ENCODER_COMMENT = "siren_ns_encoder"
+
+
+def _parse_header(path: Path, raw: bytes):
+    end = raw.find(b"end_header")
+    if not raw.startswith(b"ply") or end < 0:
+        raise MapReadError(path, "not a PLY file (no 'ply' magic or no end_header)")
+    nl = raw.find(b"\n", end)
+    if nl < 0:
+        raise MapReadError(path, "PLY header is not terminated by a newline")
+    header = raw[:nl].decode("ascii", errors="replace").splitlines()
+    fmt, elements, comments = None, [], []
+    for line in header[1:]:
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "format":
+            fmt = parts[1]
+        elif parts[0] == "comment":
+            comments.append(line[len("comment"):].strip())
+        elif parts[0] == "element":
+            elements.append((parts[1], int(parts[2]), []))
+        elif parts[0] == "property":
+            if not elements:
+                raise MapReadError(path, "PLY property before any element")
+            if parts[1] == "list":
+                elements[-1][2].append((parts[-1], None))
+            else:
+                if parts[1] not in _PLY_TYPES:
+                    raise MapReadError(path, f"unknown PLY property type {parts[1]!r}")
+                elements[-1][2].append((parts[2], _PLY_TYPES[parts[1]]))
+    if fmt not in ("binary_little_endian", "binary_big_endian", "ascii"):
+        raise MapReadError(path, f"unsupported PLY format {fmt!r}")
+    if not elements or elements[0][0] != "vertex":
+        raise MapReadError(path, "PLY file has no leading 'vertex' element")
+    _, count, props = elements[0]
+    if any(t is None for _, t in props):
+        raise MapReadError(path, "list properties in the vertex element are not Gaussian splat data")
+    return fmt, count, props, comments, nl + 1
+
+
+def _read_vertices(path: Path) -> tuple[dict, list[str]]:
+    if not path.exists():
+        raise MapReadError(path, "file does not exist")
+    raw = path.read_bytes()
+    fmt, count, props, comments, offset = _parse_header(path, raw)
+    if fmt == "ascii":
+        try:
+            arr = np.loadtxt(raw[offset:].decode().splitlines()[:count], dtype=np.float64, ndmin=2)
+        except ValueError as e:
+            raise MapReadError(path, f"malformed ASCII PLY data ({e})") from None
+        if arr.shape != (count, len(props)):
+            raise MapReadError(path, f"ASCII PLY holds {arr.shape} values, expected {count} rows of {len(props)}")
+        return {name: arr[:, i] for i, (name, _) in enumerate(props)}, comments
+    order = "<" if fmt == "binary_little_endian" else ">"
+    dtype = np.dtype([(name, order + t) for name, t in props])
+    need = dtype.itemsize * count
+    if len(raw) - offset < need:
+        raise MapReadError(path, f"truncated: {len(raw) - offset} bytes of vertex data, {need} expected for {count} vertices")
+    data = np.frombuffer(raw, dtype=dtype, count=count, offset=offset)
+    return {name: data[name] for name in dtype.names}, comments
+
+
+def _stack(cols: dict, names: list[str], path: Path) -> np.ndarray:
+    missing = [n for n in names if n not in cols]
+    if missing:
+        raise MapReadError(path, f"missing PLY properties {missing}")
+    return np.stack([np.asarray(cols[n], dtype=np.float32) for n in names], -1)
+
+
+def _numbered(cols: dict, prefix: str) -> list[str]:
+    pat = re.compile(re.escape(prefix) + r"(\d+)$")
+    idx = sorted(int(m.group(1)) for n in cols if (m := pat.match(n)))
+    return [f"{prefix}{i}" for i in idx]
+
+
+def read_ply(path, drop_invalid: bool = False) -> GaussianMap:
+    """Read a 3DGS .ply into a GaussianMap (float32, CPU).
+
+    Non-finite Gaussians are an error naming their count, unless `drop_invalid` drops them.
+    """
+    path = Path(path)
+    cols, comments = _read_vertices(path)
+    n = len(next(iter(cols.values()))) if cols else 0
+    means = _stack(cols, ["x", "y", "z"], path)
+    if "f_dc_0" in cols:
+        dc = _stack(cols, ["f_dc_0", "f_dc_1", "f_dc_2"], path)
+    elif "red" in cols:
+        rgb = _stack(cols, ["red", "green", "blue"], path)
+        if np.issubdtype(np.asarray(cols["red"]).dtype, np.integer):
+            rgb = rgb / 255.0
+        dc = (rgb - 0.5) / SH_C0
+    else:
+        raise MapReadError(path, "no colour properties (f_dc_* or red/green/blue)")
+    rest_names = _numbered(cols, "f_rest_")
+    if rest_names != [f"f_rest_{i}" for i in range(len(rest_names))] or len(rest_names) % 3:
+        raise MapReadError(path, f"f_rest_* properties ({len(rest_names)}) are not 3 channels of consecutive coefficients")
+    k = len(rest_names) // 3
+    try:
+        sh_degree_of(k)
+    except ValueError:
+        raise MapReadError(path, f"{len(rest_names)} f_rest_* properties match no SH degree (0, 9, 24 or 45 expected)") from None
+    rest = _stack(cols, rest_names, path).reshape(n, 3, k).transpose(0, 2, 1) if k else np.zeros((n, 0, 3), np.float32)
+    opacity = _stack(cols, ["opacity"], path)
+    scales = _stack(cols, ["scale_0", "scale_1", "scale_2"], path)
+    rots = _stack(cols, ["rot_0", "rot_1", "rot_2", "rot_3"], path)
+    feat_names = _numbered(cols, "feat_")
+    feats = _stack(cols, feat_names, path) if feat_names else None
+    encoder = next((c.split(None, 1)[1] for c in comments if c.startswith(ENCODER_COMMENT + " ")), None)
+
+    gmap = GaussianMap(
+        means=torch.from_numpy(means),
+        quats=torch.from_numpy(rots),
+        log_scales=torch.from_numpy(scales),
+        opacity_logits=torch.from_numpy(opacity),
+        sh_dc=torch.from_numpy(dc),
+        sh_rest=torch.from_numpy(np.ascontiguousarray(rest)),
+        features=None if feats is None else torch.from_numpy(feats),
+        source=str(path),
+        encoder=encoder if feats is not None else None,
+    )
+    return drop_or_refuse_invalid(gmap, path, drop_invalid)
+
+
+def drop_or_refuse_invalid(gmap: GaussianMap, path, drop_invalid: bool) -> GaussianMap:
+    """Refuse (or, when asked, drop) Gaussians with NaN/inf parameters."""
+    ok = gmap.finite_mask()
+    bad = int((~ok).sum())
+    if bad == 0:
+        return gmap
+    if not drop_invalid:
+        raise MapReadError(path, f"{bad} of {len(gmap)} Gaussians have NaN/inf parameters (pass drop_invalid / --drop-invalid to drop them)")
+    return gmap.select(ok)
+
+
+def write_ply(gmap: GaussianMap, path) -> None:
+    """Write a GaussianMap as a binary little-endian 3DGS .ply, atomically (float32, features as feat_*)."""
+    m = gmap.detach().to("cpu")
+    n, k = len(m), m.sh_rest.shape[1]
+    cols = {"x": m.means[:, 0], "y": m.means[:, 1], "z": m.means[:, 2]}
+    for name in ("nx", "ny", "nz"):
+        cols[name] = torch.zeros(n)
+    for c in range(3):
+        cols[f"f_dc_{c}"] = m.sh_dc[:, c]
+    rest = m.sh_rest.transpose(1, 2).reshape(n, 3 * k)
+    for i in range(3 * k):
+        cols[f"f_rest_{i}"] = rest[:, i]
+    cols["opacity"] = m.opacity_logits[:, 0]
+    for i in range(3):
+        cols[f"scale_{i}"] = m.log_scales[:, i]
+    for i in range(4):
+        cols[f"rot_{i}"] = m.quats[:, i]
+    if m.features is not None:
+        for i in range(m.features.shape[1]):
+            cols[f"feat_{i}"] = m.features[:, i]
+    dtype = np.dtype([(name, "<f4") for name in cols])
+    arr = np.empty(n, dtype=dtype)
+    for name, t in cols.items():
+        arr[name] = t.float().numpy()
+    header = ["ply", "format binary_little_endian 1.0", "comment written by siren_ns"]
+    if m.features is not None and m.encoder:
+        header.append(f"comment {ENCODER_COMMENT} {m.encoder}")
+    header.append(f"element vertex {n}")
+    header += [f"property float {name}" for name in cols]
+    header.append("end_header")
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(("\n".join(header) + "\n").encode("ascii"))
+            f.write(arr.tobytes())

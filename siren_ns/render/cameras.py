@@ -1,0 +1,68 @@
+"""Pinhole cameras in OpenCV axes (x right, y down, z forward), camera-to-world."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+@dataclass
+class PinholeCameras:
+    """A batch of C pinhole cameras sharing one image size."""
+
+    c2w: Tensor
+    """[C, 4, 4] camera-to-world, OpenCV axes."""
+    K: Tensor
+    """[C, 3, 3] intrinsics in pixels (principal point in pixel units, pixel centres at +0.5)."""
+    width: int
+    height: int
+
+    def __len__(self) -> int:
+        return self.c2w.shape[0]
+
+    @property
+    def viewmats(self) -> Tensor:
+        """[C, 4, 4] world-to-camera."""
+        return torch.linalg.inv(self.c2w)
+
+    def to(self, device) -> "PinholeCameras":
+        return PinholeCameras(self.c2w.to(device), self.K.to(device), self.width, self.height)
+
+    def __getitem__(self, i) -> "PinholeCameras":
+        idx = torch.as_tensor([i]) if isinstance(i, int) else i
+        return PinholeCameras(self.c2w[idx], self.K[idx], self.width, self.height)
+
+
+def intrinsics(fov_x_deg: float, width: int, height: int, dtype=torch.float32) -> Tensor:
+    """[3, 3] intrinsics with square pixels, horizontal field of view `fov_x_deg`, centred."""
+    f = 0.5 * width / torch.tan(torch.deg2rad(torch.tensor(fov_x_deg / 2, dtype=torch.float64)))
+    return torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]], dtype=dtype)
+
+
+def look_at(eye: Tensor, target: Tensor, up: Tensor) -> Tensor:
+    """Camera-to-world poses (OpenCV axes) looking from `eye` at `target`.
+
+    eye, target: [C, 3]; up: [3] or [C, 3] (world up; the image's y axis points against it) -> [C, 4, 4]
+    """
+    z = torch.nn.functional.normalize(target - eye, dim=-1)
+    up = up.expand_as(z)
+    x = torch.nn.functional.normalize(torch.linalg.cross(z, -up, dim=-1), dim=-1)
+    y = torch.linalg.cross(z, x, dim=-1)
+    c2w = torch.eye(4, dtype=eye.dtype).repeat(eye.shape[0], 1, 1)
+    c2w[:, :3, 0], c2w[:, :3, 1], c2w[:, :3, 2], c2w[:, :3, 3] = x, y, z, eye
+    return c2w
+
+
+def orbit_cameras(
+    center: Tensor, radius: float, n: int, width: int, height: int, fov_x_deg: float = 60.0, elevation_deg: float = 25.0
+) -> PinholeCameras:
+    """n cameras on a circle around `center` (z up), looking at it."""
+    az = torch.linspace(0, 2 * torch.pi, n + 1, dtype=torch.float64)[:-1]
+    el = torch.deg2rad(torch.tensor(elevation_deg, dtype=torch.float64))
+    offs = torch.stack((torch.cos(az) * torch.cos(el), torch.sin(az) * torch.cos(el), torch.sin(el).expand(n)), -1)
+    c = center.to(torch.float64)
+    eye = c + radius * offs
+    c2w = look_at(eye, c.expand_as(eye), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).float()
+    return PinholeCameras(c2w, intrinsics(fov_x_deg, width, height).expand(n, 3, 3).clone(), width, height)
