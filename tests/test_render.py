@@ -25,8 +25,8 @@ def _projected(gmap, cams, dtype=torch.float32):
     return radii[0], means2d[0].detach(), depths[0].detach(), conics[0].detach()
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_composite_matches_reference_values_and_gradients(seed, small_cameras):
+@pytest.mark.parametrize("seed,pair_budget", [(0, 2_000_000), (1, 2_000_000), (2, 2_000_000), (3, 300)])
+def test_composite_matches_reference_values_and_gradients(seed, pair_budget, small_cameras):
     gmap = random_map(40, seed=seed, size=0.12)
     cams = small_cameras[seed % 3]
     radii, means2d, depths, conics = _projected(gmap, cams)
@@ -37,7 +37,7 @@ def test_composite_matches_reference_values_and_gradients(seed, small_cameras):
     W, H = cams.width, cams.height
 
     leaves = [t.clone().requires_grad_() for t in (means2d, conics, opac, vals)]
-    img, acc = composite(*leaves, depths, radii, W, H)
+    img, acc = composite(*leaves, depths, radii, W, H, pair_budget=pair_budget)
     ref_leaves = [t.clone().requires_grad_() for t in (means2d, conics, opac, vals)]
     ref_img, ref_acc = reference_composite(*ref_leaves, depths, radii, W, H)
     torch.testing.assert_close(img, ref_img, atol=2e-5, rtol=1e-4)
@@ -61,7 +61,7 @@ def test_composite_handles_saturation_and_termination():
     vals = torch.rand(n, 3, generator=torch.Generator().manual_seed(1))
     depths = torch.arange(n, dtype=torch.float32).flip(0)
     radii = torch.full((n,), 12, dtype=torch.int32)
-    img, acc = composite(means2d, conics, opac, vals, depths, radii, 16, 16)
+    img, acc = composite(means2d, conics, opac, vals, depths, radii, 16, 16, pair_budget=50)
     ref_img, ref_acc = reference_composite(means2d, conics, opac, vals, depths, radii, 16, 16)
     torch.testing.assert_close(img, ref_img, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(acc, ref_acc, atol=1e-5, rtol=1e-5)

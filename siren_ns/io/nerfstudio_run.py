@@ -199,7 +199,8 @@ def _check_shapes(ckpt_path: Path, t: dict, sh_degree) -> None:
                                           f"({'N' if n < 0 else n}, {shape[1]})")
     rest = t["features_rest"]
     if rest.dim() != 3 or rest.shape[0] != n or rest.shape[2] != 3:
-        raise MapReadError(ckpt_path, f"{GAUSS_PREFIX}features_rest has shape {tuple(rest.shape)}, expected ({n}, K, 3)")
+        raise MapReadError(ckpt_path, f"{GAUSS_PREFIX}features_rest has shape {tuple(rest.shape)}, "
+                                      f"expected ({n}, K, 3)")
     try:
         degree = sh_degree_of(rest.shape[1])
     except ValueError:
