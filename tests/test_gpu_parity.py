@@ -1,0 +1,87 @@
+"""Parity of our pure-torch rasterizer (run on the CPU) with gsplat 1.4.0's CUDA kernels.
+
+Needs a CUDA GPU; skipped elsewhere. Set SIREN_PARITY_JSON=path to record the measured errors.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+import torch
+
+from siren_ns.render import rasterize
+from siren_ns.render.cameras import orbit_cameras
+
+from conftest import random_map
+
+pytestmark = [
+    pytest.mark.gpu,
+    pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU and gsplat's kernels"),
+]
+_RESULTS: dict = {}
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return ((a - b).norm() / b.norm().clamp_min(1e-12)).item()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _record():
+    yield
+    path = os.environ.get("SIREN_PARITY_JSON")
+    if path:
+        with open(path, "w") as f:
+            json.dump(_RESULTS, f, indent=2)
+
+
+@pytest.mark.parametrize("sh_degree,n_features,seed", [(0, 0, 0), (3, 0, 1), (3, 8, 2)])
+def test_torch_cpu_matches_gsplat_cuda(sh_degree, n_features, seed):
+    gmap = random_map(3000, sh_degree=sh_degree, n_features=n_features, seed=seed, spread=0.6, size=0.03)
+    cams = orbit_cameras(torch.zeros(3), 2.5, 2, width=96, height=72, fov_x_deg=55)
+    bg = torch.tensor([[0.1, 0.2, 0.3], [0.0, 0.0, 0.0]])
+    weights = {k: torch.randn(2, 72, 96, c, generator=torch.Generator().manual_seed(seed)) for k, c in
+               (("rgb", 3), ("depth", 1), ("alpha", 1), ("features", max(n_features, 1)))}
+
+    def run(device, backend):
+        leaves = [t.to(device).clone().requires_grad_() for t in
+                  (gmap.means, gmap.quats, gmap.log_scales, gmap.opacity_logits[:, 0], gmap.sh)]
+        feats = gmap.features.float().to(device).requires_grad_() if n_features else None
+        out = rasterize(
+            leaves[0], leaves[1], leaves[2].exp(), torch.sigmoid(leaves[3]), leaves[4],
+            cams.viewmats.to(device), cams.K.to(device), cams.width, cams.height, sh_degree=sh_degree,
+            features=feats, backgrounds=bg.to(device), absgrad=True, backend=backend,
+        )
+        out.info["means2d"].retain_grad()
+        loss = (out.rgb * weights["rgb"].to(device)).sum() + (out.alpha * weights["alpha"].to(device)).sum()
+        loss = loss + (out.depth * out.alpha * weights["depth"].to(device)).sum()
+        if feats is not None:
+            loss = loss + (out.features * weights["features"].to(device)).sum()
+        loss.backward()
+        grads = [p.grad.cpu() for p in leaves] + ([feats.grad.cpu()] if feats is not None else [])
+        m2d = out.info["means2d"]
+        return out, grads, m2d.grad.cpu(), m2d.absgrad.cpu()
+
+    ours, g_ours, m2d_ours, abs_ours = run("cpu", "torch")
+    ref, g_ref, m2d_ref, abs_ref = run("cuda", "gsplat")
+    rec = {
+        "rgb_max_abs": (ours.rgb - ref.rgb.cpu()).abs().max().item(),
+        "rgb_mean_abs": (ours.rgb - ref.rgb.cpu()).abs().mean().item(),
+        "alpha_max_abs": (ours.alpha - ref.alpha.cpu()).abs().max().item(),
+        "depth_rel": _rel(ours.depth * ours.alpha, (ref.depth * ref.alpha).cpu()),
+        "radii_mismatch": int((ours.info["radii"] != ref.info["radii"].cpu()).sum()),
+        "grad_rel": [_rel(a, b) for a, b in zip(g_ours, g_ref)],
+        "means2d_grad_rel": _rel(m2d_ours, m2d_ref),
+        "absgrad_rel": _rel(abs_ours, abs_ref),
+    }
+    if n_features:
+        rec["features_rel"] = _rel(ours.features, ref.features.cpu())
+    _RESULTS[f"sh{sh_degree}_feat{n_features}_seed{seed}"] = rec
+    print(rec)
+    assert rec["rgb_mean_abs"] < 1e-4 and rec["rgb_max_abs"] < 2e-2
+    assert rec["alpha_max_abs"] < 2e-2 and rec["depth_rel"] < 1e-3
+    assert rec["radii_mismatch"] <= 3
+    assert max(rec["grad_rel"]) < 2e-2 and rec["means2d_grad_rel"] < 2e-2 and rec["absgrad_rel"] < 2e-2
+    if n_features:
+        assert rec["features_rel"] < 1e-3
