@@ -17,7 +17,11 @@ if [ -x .venv/bin/python ] && [ "$(cat .setup-stamp 2>/dev/null)" = "$stamp_want
 fi
 echo "[setup] creating .venv and installing siren-ns (first run takes a few minutes)"
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
-.venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -c constraints.txt -e ".[dev]"
+log=.venv/setup.log
+if ! { .venv/bin/python -m pip install --upgrade pip && .venv/bin/python -m pip install -c constraints.txt -e ".[dev]"; } >"$log" 2>&1; then
+  tail -40 "$log"
+  echo "[setup] failed; the whole pip log is in $log" >&2
+  exit 1
+fi
 echo "$stamp_want" > .setup-stamp
 echo "[setup] done"

@@ -48,7 +48,7 @@ def look_at(eye: Tensor, target: Tensor, up: Tensor) -> Tensor:
     """
     z = torch.nn.functional.normalize(target - eye, dim=-1)
     up = up.expand_as(z)
-    x = torch.nn.functional.normalize(torch.linalg.cross(z, -up, dim=-1), dim=-1)
+    x = torch.nn.functional.normalize(torch.linalg.cross(z, up, dim=-1), dim=-1)
     y = torch.linalg.cross(z, x, dim=-1)
     c2w = torch.eye(4, dtype=eye.dtype).repeat(eye.shape[0], 1, 1)
     c2w[:, :3, 0], c2w[:, :3, 1], c2w[:, :3, 2], c2w[:, :3, 3] = x, y, z, eye

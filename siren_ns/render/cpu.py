@@ -23,6 +23,8 @@ ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.999
 TRANSMITTANCE_MIN = 1e-4
 TILE_SIZE = 16
+OVERDRAW_FOR_VISIBILITY_PASS = 64
+"""Candidate pairs per pixel above which `composite` first drops pairs behind saturated pixels."""
 
 
 def _row_spans(means2d: Tensor, conics: Tensor, opacities: Tensor, radii: Tensor, width: int, height: int, tile_size: int):
@@ -219,8 +221,9 @@ def composite(
     opacities: [N]; values: [N, D] per-Gaussian channels to composite; depths: [N] camera z (sort key);
     radii: [N] int, 0 = culled.
     means2d_absgrad: optional [N, 2] buffer; after backward it holds Σ over pixels of |∂L/∂means2d|.
-    pair_budget: above this many candidate (pixel, Gaussian) pairs, a chunked visibility pass first
-    drops the pairs behind saturated pixels (bounds memory; same result).
+    pair_budget: above this many candidate (pixel, Gaussian) pairs, and when overdraw is heavy or the
+    pairs exceed 8x this, a chunked visibility pass first drops the pairs behind saturated pixels
+    (bounds memory; same result).
     -> (image [H, W, D], alpha [H, W, 1]), both differentiable w.r.t. means2d, conics, opacities, values.
     """
     D = values.shape[-1]
@@ -230,7 +233,10 @@ def composite(
         ids = ids[torch.sort(depths[ids], stable=True).indices]
         m2d, con, op = means2d[ids], conics[ids], opacities[ids]
         rows = _row_spans(m2d, con, op, radii[ids], width, height, tile_size)
-        if int(rows[3].sum()) <= pair_budget:
+        n_pairs = int(rows[3].sum())
+        # The visibility pass pays off under heavy overdraw (pairs hidden behind saturated pixels)
+        # and bounds memory; otherwise one pass over all candidates is faster.
+        if n_pairs <= pair_budget or (n_pairs <= 8 * pair_budget and n_pairs < OVERDRAW_FOR_VISIBILITY_PASS * width * height):
             local, pix = _expand_rows(*rows, width)
             pix, order = torch.sort(pix, stable=True)
             local = local[order]

@@ -1,0 +1,1 @@
+"""Synthetic scenes with known ground truth, baselines and evaluation."""
