@@ -45,11 +45,11 @@ def _sh_colors(means: Tensor, sh: Tensor, sh_degree: int, viewmats: Tensor, radi
     return torch.clamp_min(colors + 0.5, 0.0)
 
 
-def _project(means, quats, scales, viewmats, Ks, width, height, eps2d, near_plane, far_plane):
+def _project(means, quats, scales, viewmats, Ks, width, height, eps2d, near_plane, far_plane, compensations=False):
     from gsplat.cuda._torch_impl import _fully_fused_projection, _quat_scale_to_covar_preci
 
     covars, _ = _quat_scale_to_covar_preci(quats, scales, compute_preci=False)
-    return _fully_fused_projection(means, covars, viewmats, Ks, width, height, eps2d, near_plane, far_plane)
+    return _fully_fused_projection(means, covars, viewmats, Ks, width, height, eps2d, near_plane, far_plane, compensations)
 
 
 def rasterize(
@@ -66,6 +66,7 @@ def rasterize(
     features: Optional[Tensor] = None,
     backgrounds: Optional[Tensor] = None,
     absgrad: bool = False,
+    antialiased: bool = False,
     eps2d: float = 0.3,
     near_plane: float = 0.01,
     far_plane: float = 1e10,
@@ -77,6 +78,7 @@ def rasterize(
     opacities: [N] in (0, 1); sh: [N, K, 3] SH coefficients (dc first), or [N, 3] plain RGB when
     sh_degree is None; viewmats: [C, 4, 4] world-to-camera; Ks: [C, 3, 3];
     features: optional [N, D] channels composited like colour; backgrounds: optional [C, 3].
+    antialiased: scale opacities by the blur's density compensation (gsplat's "antialiased" mode).
     backend: "gsplat" (CUDA kernels), "torch" (pure torch, any device), "auto" (gsplat on CUDA).
     """
     if backend == "auto":
@@ -93,12 +95,15 @@ def rasterize(
     if backend == "gsplat":
         return _rasterize_gsplat(
             means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree, features, backgrounds,
-            absgrad, eps2d, near_plane, far_plane,
+            absgrad, antialiased, eps2d, near_plane, far_plane,
         )
     if backend != "torch":
         raise ValueError(f"unknown backend {backend!r}: expected 'auto', 'gsplat' or 'torch'")
 
-    radii, means2d, depths, conics, _ = _project(means, quats, scales, viewmats, Ks, width, height, eps2d, near_plane, far_plane)
+    radii, means2d, depths, conics, comp = _project(
+        means, quats, scales, viewmats, Ks, width, height, eps2d, near_plane, far_plane, antialiased
+    )
+    cam_opacities = opacities.expand(C, -1) * comp if antialiased else opacities.expand(C, -1)
     if sh_degree is None:
         colors = sh[None].expand(C, -1, -1)
     else:
@@ -113,7 +118,7 @@ def rasterize(
         if features is not None:
             chans.append(features.to(means.dtype))
         img, acc = cpu.composite(
-            means2d[c], conics[c], opacities, torch.cat(chans, -1), depths[c], radii[c], width, height,
+            means2d[c], conics[c], cam_opacities[c], torch.cat(chans, -1), depths[c], radii[c], width, height,
             means2d_absgrad=None if absgrad_buf is None else absgrad_buf[c],
         )
         rgb = img[..., :3]
@@ -129,7 +134,7 @@ def rasterize(
         "radii": radii,
         "depths": depths,
         "conics": conics,
-        "opacities": opacities,
+        "opacities": cam_opacities,
         "width": width,
         "height": height,
         "n_cameras": C,
@@ -148,7 +153,7 @@ def rasterize(
 
 def _rasterize_gsplat(
     means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree, features, backgrounds,
-    absgrad, eps2d, near_plane, far_plane,
+    absgrad, antialiased, eps2d, near_plane, far_plane,
 ) -> RenderOutput:
     from gsplat import rasterization
 
@@ -169,6 +174,7 @@ def _rasterize_gsplat(
         means, quats, scales, opacities, colors, viewmats, Ks, width, height,
         near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, sh_degree=deg, packed=False,
         absgrad=absgrad, backgrounds=bg, render_mode="RGB+ED",
+        rasterize_mode="antialiased" if antialiased else "classic",
     )
     return RenderOutput(
         rgb=render[..., :3],

@@ -1,0 +1,1 @@
+"""The nerfstudio plugin: semantic-splatfacto's config, model, field and datamanager."""

@@ -1,0 +1,314 @@
+"""semantic-splatfacto: splatfacto's Gaussians trained jointly with a semantic field ψ (SIREN.md §1).
+
+Each training step renders RGB and expected depth, back-projects a random subset of confidently
+covered pixels, z·K⁻¹[u+½, v+½, 1], into world space, queries ψ there and adds
+γ‖I_f − Î_f‖² − β·cos(I_f, Î_f) against the 2D encoder's features at those pixels.
+
+ψ(μ) is baked into every checkpoint as a per-Gaussian, non-trainable float16 tensor
+(`gauss_params.semantic_features`), which densification and pruning carry along like any other
+Gaussian attribute. Readers get features without the field, and a model built with
+`semantic_field=False` (a fused map) renders, trains and keeps its semantics from that tensor.
+
+Runs on a CPU: no `.cuda()` calls, our rasterizer where CUDA is absent, LPIPS only when its
+backbone weights are already on disk (no download at init).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, Optional, Tuple, Type
+
+import torch
+from torch import Tensor
+from torch.nn import Parameter
+
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig, get_viewmat
+
+from siren_ns.method.field import SemanticField
+from siren_ns.render import rasterize
+
+SEMANTIC_PARAM = "semantic_features"
+"""Name of the baked per-Gaussian features in `gauss_params` (checkpoint key `_model.gauss_params.semantic_features`)."""
+LPIPS_BACKBONE = "alexnet-owt-7be5be79.pth"
+
+
+def lpips_weights_available() -> bool:
+    """torchmetrics' LPIPS needs torchvision's AlexNet weights; true when they are in torch's hub cache."""
+    return (Path(torch.hub.get_dir()) / "checkpoints" / LPIPS_BACKBONE).is_file()
+
+
+@contextlib.contextmanager
+def _no_lpips_download():
+    """Make splatfacto's populate_modules build no LPIPS metric when its weights would need a download."""
+    if lpips_weights_available():
+        yield
+        return
+    import torchmetrics.image.lpip as lpip_module
+
+    original = lpip_module.LearnedPerceptualImagePatchSimilarity
+    lpip_module.LearnedPerceptualImagePatchSimilarity = lambda *args, **kwargs: None
+    try:
+        yield
+    finally:
+        lpip_module.LearnedPerceptualImagePatchSimilarity = original
+
+
+@dataclass
+class SemanticSplatfactoModelConfig(SplatfactoModelConfig):
+    """splatfacto plus a hash-grid semantic field trained on 2D encoder features."""
+
+    _target: Type = field(default_factory=lambda: SemanticSplatfactoModel)
+    semantic_field: bool = True
+    """Train a semantic field ψ. False: the map only carries baked per-Gaussian features (fused maps)."""
+    feature_dim: int = 0
+    """Feature width D; 0 takes the width of the datamanager's encoder."""
+    encoder: str = ""
+    """Name of the encoder whose features the map carries; empty takes the datamanager's."""
+    semantic_pixels: int = 4096
+    """Pixels back-projected per training step for the semantic loss."""
+    semantic_min_alpha: float = 0.5
+    """Pixels whose accumulated opacity is below this are not back-projected."""
+    semantic_l2_weight: float = 1.0
+    """γ: weight of the squared feature error ‖I_f − Î_f‖²."""
+    semantic_cos_weight: float = 0.5
+    """β: weight of the (negated) cosine similarity between target and predicted features."""
+    semantic_moves_geometry: bool = False
+    """Let the semantic loss's gradient reach the Gaussians through the back-projected depth."""
+    hash_levels: int = 16
+    """Hash-grid levels."""
+    hash_min_res: int = 16
+    """Coarsest hash-grid resolution."""
+    hash_max_res: int = 1024
+    """Finest hash-grid resolution."""
+    hash_log2_size: int = 19
+    """log2 of the hash table size per level."""
+    hash_features_per_level: int = 2
+    """Features per hash-grid level."""
+    mlp_hidden_dim: int = 128
+    """Width of the MLP after the hash grid."""
+    mlp_layers: int = 2
+    """Layers of that MLP."""
+
+
+class SemanticSplatfactoModel(SplatfactoModel):
+    config: SemanticSplatfactoModelConfig
+
+    def populate_modules(self):
+        # splatfacto colours seed points with a .cuda() call: on a CPU, skip that branch and colour them here.
+        seed_rgb = None
+        if self.seed_points is not None and not torch.cuda.is_available() and len(self.seed_points[1]) > 0:
+            seed_rgb = self.seed_points[1]
+            self.seed_points = (self.seed_points[0], self.seed_points[1][:0])
+        with _no_lpips_download():
+            super().populate_modules()
+        if seed_rgb is not None:
+            rgb = seed_rgb.float() / 255
+            dc = RGB2SH(rgb) if self.config.sh_degree > 0 else torch.logit(rgb, eps=1e-10)
+            self.gauss_params["features_dc"] = Parameter(dc)
+
+        meta = self.kwargs.get("metadata") or {}
+        self.feature_dim = int(self.config.feature_dim or meta.get("semantic_dim") or 0)
+        self.encoder_name = self.config.encoder or meta.get("semantic_encoder") or ""
+        if self.feature_dim <= 0:
+            raise ValueError("semantic-splatfacto needs a feature width: set --pipeline.model.feature-dim or use "
+                             "the semantic datamanager, which takes it from its encoder")
+        self.gauss_params[SEMANTIC_PARAM] = Parameter(
+            torch.zeros(self.num_points, self.feature_dim, dtype=torch.float16), requires_grad=False
+        )
+        self.semantic_field: Optional[SemanticField] = None
+        if self.config.semantic_field:
+            c = self.config
+            self.semantic_field = SemanticField(
+                self.scene_box.aabb, self.feature_dim, num_levels=c.hash_levels, min_res=c.hash_min_res,
+                max_res=c.hash_max_res, log2_hashmap_size=c.hash_log2_size,
+                features_per_level=c.hash_features_per_level, hidden_dim=c.mlp_hidden_dim, num_layers=c.mlp_layers,
+            )
+
+    # --- parameters and checkpoints -------------------------------------------------------------
+
+    @property
+    def semantic_features(self) -> Tensor:
+        """[N, D] float16 baked ψ(μ)."""
+        return self.gauss_params[SEMANTIC_PARAM]
+
+    def get_param_groups(self) -> Dict[str, list]:
+        groups = super().get_param_groups()
+        if self.semantic_field is not None:
+            groups["semantic_field"] = list(self.semantic_field.parameters())
+        return groups
+
+    @torch.no_grad()
+    def bake_semantic_features(self) -> None:
+        """ψ at every Gaussian's mean, into the baked tensor."""
+        if self.semantic_field is None:
+            return
+        feats = self.semantic_field.query_chunked(self.means.detach())
+        self.gauss_params[SEMANTIC_PARAM] = Parameter(feats.to(torch.float16), requires_grad=False)
+
+    def state_dict(self, *args, **kwargs):
+        # Checkpoints must carry ψ(μ) of the Gaussians as they are now.
+        if self.semantic_field is not None and self.training:
+            self.bake_semantic_features()
+        return super().state_dict(*args, **kwargs)
+
+    def load_state_dict(self, state_dict, **kwargs):  # type: ignore[override]
+        key = f"gauss_params.{SEMANTIC_PARAM}"
+        if key in state_dict:
+            self.feature_dim = state_dict[key].shape[1]
+            self.gauss_params[SEMANTIC_PARAM] = Parameter(
+                torch.zeros(state_dict[key].shape, dtype=torch.float16, device=self.device), requires_grad=False)
+        result = super().load_state_dict(state_dict, **kwargs)
+        # splatfacto re-creates every Gaussian parameter as trainable float32; ours is neither.
+        self.gauss_params[SEMANTIC_PARAM] = Parameter(self.semantic_features.detach().to(torch.float16),
+                                                      requires_grad=False)
+        return result
+
+    # --- rendering ------------------------------------------------------------------------------
+
+    def get_outputs(self, camera: Cameras) -> Dict[str, Tensor]:
+        if not isinstance(camera, Cameras):
+            return {}
+        if self.training:
+            assert camera.shape[0] == 1, "one camera at a time"
+            c2w_gl = self.camera_optimizer.apply_to_camera(camera)
+        else:
+            c2w_gl = camera.camera_to_worlds
+
+        keep = None
+        if self.crop_box is not None and not self.training:
+            keep = self.crop_box.within(self.means).squeeze()
+            if keep.sum() == 0:
+                return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
+
+        def crop(t: Tensor) -> Tensor:
+            return t if keep is None else t[keep]
+
+        scale = self._get_downscale_factor()
+        camera.rescale_output_resolution(1 / scale)
+        viewmat = get_viewmat(c2w_gl)
+        K = camera.get_intrinsics_matrices().to(self.device)
+        W, H = int(camera.width.item()), int(camera.height.item())
+        self.last_size = (H, W)
+        camera.rescale_output_resolution(scale)
+
+        sh = torch.cat((crop(self.features_dc)[:, None], crop(self.features_rest)), dim=1)
+        if self.config.sh_degree > 0:
+            sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
+        else:
+            sh, sh_degree = torch.sigmoid(sh[:, 0]), None
+        if self.config.rasterize_mode not in ("classic", "antialiased"):
+            raise ValueError(f"unknown rasterize_mode {self.config.rasterize_mode!r}")
+        extra = None if self.training else self._viewer_channels(keep)
+        out = rasterize(
+            crop(self.means), crop(self.quats), torch.exp(crop(self.scales)), torch.sigmoid(crop(self.opacities)).squeeze(-1),
+            sh, viewmat, K, W, H, sh_degree=sh_degree, features=extra, absgrad=self.strategy.absgrad,
+            antialiased=self.config.rasterize_mode == "antialiased",
+        )
+        self.info = out.info
+        if self.training:
+            self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
+
+        background = self._get_background_color()
+        alpha = out.alpha
+        rgb = torch.clamp(out.rgb + (1 - alpha) * background, 0.0, 1.0)
+        if self.config.use_bilateral_grid and self.training and camera.metadata and "cam_idx" in camera.metadata:
+            rgb = self._apply_bilateral_grid(rgb, camera.metadata["cam_idx"], H, W)
+        depth = torch.where(alpha > 0, out.depth, out.depth.detach().max())
+        if background.shape[0] == 3 and not self.training:
+            background = background.expand(H, W, 3)
+        outputs = {
+            "rgb": rgb.squeeze(0),
+            "depth": depth.squeeze(0),
+            "accumulation": alpha.squeeze(0),
+            "background": background,
+            "expected_depth": out.depth.squeeze(0),
+            "c2w_opencv": torch.linalg.inv(viewmat[0]),
+            "K": K[0],
+        }
+        if extra is not None:
+            outputs.update(self._split_viewer_channels(out.features[0]))
+        return outputs
+
+    # Viewer channels are added in the viewer module (method/viewer.py) when it is in use.
+    def _viewer_channels(self, keep: Optional[Tensor]) -> Optional[Tensor]:
+        return None
+
+    def _split_viewer_channels(self, feats: Tensor) -> Dict[str, Tensor]:
+        return {}
+
+    # --- semantic loss --------------------------------------------------------------------------
+
+    def _semantic_samples(self, outputs: Dict[str, Tensor], batch: Dict, n: int, generator=None):
+        """Back-projected points of confidently covered pixels, and the target features there.
+
+        -> (points [P, 3] world, targets [P, D] unit length) or None when nothing qualifies.
+        """
+        from siren_ns.semantics.cache import sample_features
+
+        fmap = batch.get("semantic_features")
+        if fmap is None:
+            return None
+        alpha = outputs["accumulation"][..., 0]
+        H, W = alpha.shape
+        cand = (alpha.detach() > self.config.semantic_min_alpha).flatten().nonzero().squeeze(-1)
+        if cand.numel() == 0:
+            return None
+        pick = cand[torch.randperm(cand.numel(), device=cand.device, generator=generator)[:n]]
+        u = (pick % W).to(alpha.dtype) + 0.5
+        v = torch.div(pick, W, rounding_mode="floor").to(alpha.dtype) + 0.5
+        z = outputs["expected_depth"].reshape(-1)[pick]
+        if not self.config.semantic_moves_geometry:
+            z = z.detach()
+        K, c2w = outputs["K"], outputs["c2w_opencv"]
+        if not self.config.semantic_moves_geometry:
+            c2w = c2w.detach()
+        x_cam = torch.stack(((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)), -1) * z[:, None]
+        points = x_cam @ c2w[:3, :3].T + c2w[:3, 3]
+        targets = sample_features(fmap.to(self.device), torch.stack((u, v), -1), (W, H))
+        return points, targets
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
+        loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
+        if self.semantic_field is not None and self.training:
+            samples = self._semantic_samples(outputs, batch, self.config.semantic_pixels)
+            if samples is not None:
+                points, target = samples
+                pred = self.semantic_field(points)
+                loss_dict["semantic_l2"] = self.config.semantic_l2_weight * (pred - target).pow(2).sum(-1).mean()
+                loss_dict["semantic_cos"] = -self.config.semantic_cos_weight * torch.nn.functional.cosine_similarity(
+                    pred, target, dim=-1).mean()
+        return loss_dict
+
+    @torch.no_grad()
+    def semantic_cosine(self, outputs, batch, n: int = 8192) -> Optional[float]:
+        """Mean cosine between ψ at back-projected pixels and the image's features (a fixed subset)."""
+        if self.semantic_field is None:
+            return None
+        g = torch.Generator(device=outputs["accumulation"].device).manual_seed(0)
+        samples = self._semantic_samples(outputs, batch, n, generator=g)
+        if samples is None:
+            return None
+        points, target = samples
+        pred = self.semantic_field.query_chunked(points)
+        return torch.nn.functional.cosine_similarity(pred, target, dim=-1).mean().item()
+
+    def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
+        metrics = super().get_metrics_dict(outputs, batch)
+        metrics["gaussian_count"] = self.num_points
+        return metrics
+
+    def get_image_metrics_and_images(self, outputs, batch) -> Tuple[Dict[str, float], Dict[str, Tensor]]:
+        gt = self.composite_with_background(self.get_gt_img(batch["image"]), outputs["background"])
+        pred = outputs["rgb"]
+        gt_b, pred_b = torch.moveaxis(gt, -1, 0)[None], torch.moveaxis(pred, -1, 0)[None]
+        metrics = {"psnr": float(self.psnr(gt_b, pred_b).item()), "ssim": float(self.ssim(gt_b, pred_b))}
+        if self.lpips is not None:
+            metrics["lpips"] = float(self.lpips(gt_b, pred_b))
+        cos = self.semantic_cosine(outputs, batch)
+        if cos is not None:
+            metrics["semantic_cosine"] = cos
+        return metrics, {"img": torch.cat((gt, pred), dim=1)}

@@ -1,0 +1,48 @@
+"""Training semantic-splatfacto through nerfstudio's own Trainer, small and fast, for tests."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from siren_ns.method.config import semantic_splatfacto_config
+
+
+def tiny_train_config(data: Path, output_dir: Path, steps: int, cache_dir: Path, **model_overrides):
+    cfg = semantic_splatfacto_config()
+    cfg.machine.device_type = "cpu"
+    cfg.max_num_iterations = steps
+    cfg.steps_per_save = steps
+    cfg.steps_per_eval_image = 10_000
+    cfg.steps_per_eval_all_images = 10_000
+    cfg.output_dir = output_dir
+    cfg.vis = "tensorboard"
+    cfg.data = data
+    dm = cfg.pipeline.datamanager
+    dm.data = data
+    dm.feature_cache_dir = cache_dir
+    dm.dataparser.orientation_method = "none"
+    dm.dataparser.center_method = "none"
+    dm.dataparser.auto_scale_poses = False
+    dm.dataparser.eval_mode = "interval"
+    dm.dataparser.eval_interval = 4
+    model = cfg.pipeline.model
+    model.sh_degree = 1
+    model.hash_log2_size = 15
+    model.hash_levels = 12
+    model.hash_max_res = 256
+    model.semantic_pixels = 2048
+    model.warmup_length = 10
+    model.refine_every = 10
+    model.num_downscales = 0
+    for k, v in model_overrides.items():
+        setattr(model, k, v)
+    return cfg
+
+
+def train(cfg):
+    cfg.set_timestamp()
+    cfg.save_config()
+    trainer = cfg.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    trainer.train()
+    return trainer
