@@ -215,11 +215,16 @@ def _check_shapes(ckpt_path: Path, t: dict, sh_degree) -> None:
         raise MapReadError(ckpt_path, f"semantic features have shape {tuple(sem.shape)}, expected ({n}, D)")
 
 
-def _encoder_name(model_cfg: dict):
-    enc = model_cfg.get("encoder")
-    if isinstance(enc, dict):
-        enc = enc.get("name")
-    return None if enc is None or isinstance(enc, (dict, list)) else str(enc)
+def _encoder_name(cfg: dict):
+    """The model config's `encoder`, else the datamanager's (semantic-splatfacto keeps it there)."""
+    pipeline = cfg.get("pipeline") if isinstance(cfg.get("pipeline"), dict) else {}
+    datamanager = pipeline.get("datamanager") if isinstance(pipeline.get("datamanager"), dict) else {}
+    for enc in (_model_config(cfg).get("encoder"), datamanager.get("encoder")):
+        if isinstance(enc, dict):
+            enc = enc.get("name")
+        if enc and not isinstance(enc, (dict, list)):
+            return str(enc)
+    return None
 
 
 def read_nerfstudio_run(config_path, drop_invalid: bool = False) -> GaussianMap:
@@ -266,7 +271,7 @@ def read_nerfstudio_run(config_path, drop_invalid: bool = False) -> GaussianMap:
         sh_rest=t["features_rest"],
         features=semantic,
         source=str(config_path),
-        encoder=_encoder_name(model_cfg) if semantic is not None else None,
+        encoder=_encoder_name(cfg) if semantic is not None else None,
         extra=extra,
     )
     return drop_or_refuse_invalid(gmap, ckpt_path, drop_invalid)

@@ -54,6 +54,9 @@ def semantic_splatfacto_config() -> TrainerConfig:
             "camera_opt": _adam(1e-4, 5e-7, warmup=1000),
             "bilateral_grid": _adam(2e-3, 1e-4, warmup=1000),
             "semantic_field": _adam(1e-2, 1e-3),
+            # Baked features are not trained, but gsplat's densification updates every Gaussian
+            # attribute through its optimizer, so they get one that never steps (no gradient).
+            "semantic_features": _adam(0.0),
         },
         viewer=ViewerConfig(num_rays_per_chunk=1 << 15),
         vis="viewer",

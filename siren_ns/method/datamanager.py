@@ -14,6 +14,27 @@ from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager, FullImageDatamanagerConfig
 
 
+class SemanticSetupError(SystemExit):
+    """A problem with the data or the encoder, found before training starts. Subclasses SystemExit so
+    that ns-train ends with this one-line message instead of a traceback."""
+
+    def __init__(self, message: str):
+        super().__init__(f"semantic-splatfacto: {message}")
+
+
+def _check_images(paths) -> None:
+    from PIL import Image
+
+    for path in paths:
+        try:
+            with Image.open(path) as im:
+                im.verify()
+        except FileNotFoundError:
+            raise SemanticSetupError(f"{path}: image file does not exist") from None
+        except Exception as e:  # noqa: BLE001 - PIL raises many kinds for broken files
+            raise SemanticSetupError(f"{path}: unreadable image ({type(e).__name__}: {e})") from None
+
+
 def default_feature_cache() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "siren_ns" / "features"
 
@@ -35,12 +56,24 @@ class SemanticDatamanagerConfig(FullImageDatamanagerConfig):
 class SemanticDatamanager(FullImageDatamanager):
     config: SemanticDatamanagerConfig
 
-    def __init__(self, config: SemanticDatamanagerConfig, *args, **kwargs):
-        from siren_ns.semantics import get_encoder
+    def __init__(self, config: SemanticDatamanagerConfig, *args, test_mode: str = "val", **kwargs):
+        from siren_ns.semantics import EncoderWeightsMissing, get_encoder
 
-        super().__init__(config, *args, **kwargs)
+        data = config.data if config.data is not None else config.dataparser.data
+        if data is None or not Path(data).exists():
+            raise SemanticSetupError(f"{data}: dataset path does not exist")
         options = {} if config.encoder_weights is None else {"weights": str(config.encoder_weights)}
-        self.encoder = get_encoder(config.encoder, **options)
+        try:
+            self.encoder = get_encoder(config.encoder, **options)
+        except (ValueError, EncoderWeightsMissing) as e:
+            raise SemanticSetupError(str(e)) from None
+        super().__init__(config, *args, test_mode=test_mode, **kwargs)
+        if test_mode == "val":  # training: fail on bad images or missing weights now, not at step 0
+            _check_images(self.train_dataparser_outputs.image_filenames)
+            try:
+                self.train_features
+            except EncoderWeightsMissing as e:
+                raise SemanticSetupError(str(e)) from None
         # The pipeline hands this metadata to the model, which sizes its field from it.
         self.train_dataset.metadata["semantic_dim"] = self.encoder.dim
         self.train_dataset.metadata["semantic_encoder"] = self.encoder.name
@@ -48,8 +81,8 @@ class SemanticDatamanager(FullImageDatamanager):
     def _features(self, cached: List[Dict]) -> List[torch.Tensor]:
         from siren_ns.semantics.cache import FeatureCache
 
-        images = [d["image"] for d in cached]
-        return FeatureCache(self.config.feature_cache_dir).get(images, self.encoder)
+        images = [d["image"].float() / 255 if d["image"].dtype == torch.uint8 else d["image"] for d in cached]
+        return [f.half() for f in FeatureCache(self.config.feature_cache_dir).get(images, self.encoder)]
 
     @cached_property
     def train_features(self) -> List[torch.Tensor]:

@@ -26,7 +26,7 @@ from torch import Tensor
 from torch.nn import Parameter
 
 from nerfstudio.cameras.cameras import Cameras
-from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig, get_viewmat
+from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig
 
 from siren_ns.method.field import SemanticField
 from siren_ns.render import rasterize
@@ -39,6 +39,17 @@ LPIPS_BACKBONE = "alexnet-owt-7be5be79.pth"
 def lpips_weights_available() -> bool:
     """torchmetrics' LPIPS needs torchvision's AlexNet weights; true when they are in torch's hub cache."""
     return (Path(torch.hub.get_dir()) / "checkpoints" / LPIPS_BACKBONE).is_file()
+
+
+def viewmats_from_nerfstudio(c2w_gl: Tensor) -> Tensor:
+    """nerfstudio camera-to-world [C, 3, 4] (OpenGL axes) -> world-to-camera [C, 4, 4] (OpenCV axes).
+
+    (splatfacto's own helper is wrapped in torch.compile, which costs a C++ build on CPUs.)
+    """
+    c2w = torch.eye(4, dtype=c2w_gl.dtype, device=c2w_gl.device).repeat(c2w_gl.shape[0], 1, 1)
+    c2w[:, :3, :4] = c2w_gl[:, :3, :4]
+    c2w[:, :3, 1:3] *= -1
+    return torch.linalg.inv(c2w)
 
 
 @contextlib.contextmanager
@@ -137,6 +148,7 @@ class SemanticSplatfactoModel(SplatfactoModel):
 
     def get_param_groups(self) -> Dict[str, list]:
         groups = super().get_param_groups()
+        groups["semantic_features"] = [self.gauss_params[SEMANTIC_PARAM]]
         if self.semantic_field is not None:
             groups["semantic_field"] = list(self.semantic_field.parameters())
         return groups
@@ -147,7 +159,8 @@ class SemanticSplatfactoModel(SplatfactoModel):
         if self.semantic_field is None:
             return
         feats = self.semantic_field.query_chunked(self.means.detach())
-        self.gauss_params[SEMANTIC_PARAM] = Parameter(feats.to(torch.float16), requires_grad=False)
+        # In place: the optimizer and densification hold this very Parameter.
+        self.gauss_params[SEMANTIC_PARAM].data = feats.to(torch.float16)
 
     def state_dict(self, *args, **kwargs):
         # Checkpoints must carry ψ(μ) of the Gaussians as they are now.
@@ -166,6 +179,24 @@ class SemanticSplatfactoModel(SplatfactoModel):
         self.gauss_params[SEMANTIC_PARAM] = Parameter(self.semantic_features.detach().to(torch.float16),
                                                       requires_grad=False)
         return result
+
+    def step_cb(self, optimizers, step):
+        super().step_cb(optimizers, step)
+        # splatfacto's load_state_dict makes new Parameters after the optimizers were built (resume,
+        # fine-tuning); point the optimizers, and any state they loaded, at the live ones.
+        for name, opt in self.optimizers.items():
+            if name not in self.gauss_params:
+                continue
+            live, group = self.gauss_params[name], opt.param_groups[0]
+            stale = group["params"][0]
+            if stale is not live:
+                if stale in opt.state:
+                    opt.state[live] = opt.state.pop(stale)
+                group["params"] = [live]
+
+    def step_post_backward(self, step):
+        super().step_post_backward(step)
+        self.gauss_params[SEMANTIC_PARAM].requires_grad_(False)  # densification re-creates it as trainable
 
     # --- rendering ------------------------------------------------------------------------------
 
@@ -189,7 +220,7 @@ class SemanticSplatfactoModel(SplatfactoModel):
 
         scale = self._get_downscale_factor()
         camera.rescale_output_resolution(1 / scale)
-        viewmat = get_viewmat(c2w_gl)
+        viewmat = viewmats_from_nerfstudio(c2w_gl)
         K = camera.get_intrinsics_matrices().to(self.device)
         W, H = int(camera.width.item()), int(camera.height.item())
         self.last_size = (H, W)

@@ -55,6 +55,12 @@ def look_at(eye: Tensor, target: Tensor, up: Tensor) -> Tensor:
     return c2w
 
 
+def cameras_around(lo: Tensor, hi: Tensor, n: int, width: int, height: int, fov_x_deg: float = 60.0, seed: int = 0):
+    """Views of a box (a map's robust box, z up) from rings around it, looking inwards."""
+    center = ((lo + hi) / 2).to(torch.float64)
+    return ring_cameras(center, 0.7 * (hi - lo).norm().item(), n, width, height, fov_x_deg=fov_x_deg, seed=seed)
+
+
 def orbit_cameras(
     center: Tensor, radius: float, n: int, width: int, height: int, fov_x_deg: float = 60.0, elevation_deg: float = 25.0
 ) -> PinholeCameras:
@@ -65,4 +71,16 @@ def orbit_cameras(
     c = center.to(torch.float64)
     eye = c + radius * offs
     c2w = look_at(eye, c.expand_as(eye), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).float()
+    return PinholeCameras(c2w, intrinsics(fov_x_deg, width, height).expand(n, 3, 3).clone(), width, height)
+
+
+def ring_cameras(center: torch.Tensor, radius: float, n: int, width: int, height: int, fov_x_deg: float = 60.0,
+                 elevations_deg=(20.0, 40.0), seed: int = 0) -> PinholeCameras:
+    """n cameras on rings around `center` (z up) at alternating elevations, looking at it with jitter."""
+    g = torch.Generator().manual_seed(seed)
+    az = torch.linspace(0, 2 * torch.pi, n + 1, dtype=torch.float64)[:-1] + 0.1 * torch.rand(n, generator=g, dtype=torch.float64)
+    el = torch.deg2rad(torch.tensor([elevations_deg[i % len(elevations_deg)] for i in range(n)], dtype=torch.float64))
+    eye = center + radius * torch.stack((torch.cos(az) * torch.cos(el), torch.sin(az) * torch.cos(el), torch.sin(el)), -1)
+    target = center + 0.2 * radius * (torch.rand(n, 3, generator=g, dtype=torch.float64) - 0.5)
+    c2w = look_at(eye, target, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).float()
     return PinholeCameras(c2w, intrinsics(fov_x_deg, width, height).expand(n, 3, 3).clone(), width, height)

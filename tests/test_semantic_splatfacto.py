@@ -1,0 +1,164 @@
+"""semantic-splatfacto on CPU: training through nerfstudio's Trainer, baked features, held-out
+feature cosine, runs written from a GaussianMap opening in nerfstudio, and bad input."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from siren_ns.bench.datasets import make_synthetic_dataset
+from siren_ns.bench.synthetic import SceneConfig, make_scene
+from siren_ns.images import psnr
+from siren_ns.io import read_map, read_ply
+from siren_ns.method.datamanager import SemanticSetupError
+from siren_ns.render import render_map
+
+from train_utils import tiny_train_config, train
+
+BIN = Path(sys.executable).parent
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic")
+    return make_synthetic_dataset(root / "data", SceneConfig(n_gaussians=6000), n_views=16, width=128, height=96,
+                                  n_seed_points=1500).parent
+
+
+@pytest.fixture(scope="module")
+def trained(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs")
+    cfg = tiny_train_config(dataset, out, steps=80, cache_dir=out / "cache")
+    return train(cfg)
+
+
+def _config_path(trainer) -> Path:
+    return trainer.base_dir / "config.yml"
+
+
+def test_checkpoint_reads_into_gaussian_map_with_baked_features(trained):
+    gmap = read_map(_config_path(trained))
+    model = trained.pipeline.model
+    assert gmap.features is not None and gmap.features.dtype == torch.float16
+    assert gmap.features.shape == (model.num_points, 64) and gmap.encoder == "xfeat"
+    # Baked = ψ(μ) of the Gaussians as saved, though densification changed N during training.
+    with torch.no_grad():
+        psi = model.semantic_field(gmap.means)
+    torch.testing.assert_close(gmap.features.float(), psi, atol=2e-3, rtol=2e-3)
+    assert len(gmap) != 1500  # densification ran and the features followed it
+
+
+def test_heldout_feature_cosine_beats_mean_feature_baseline(trained):
+    model, dm = trained.pipeline.model, trained.pipeline.datamanager
+    model.eval()
+    train_feats = torch.cat([f.float().reshape(-1, f.shape[-1]) for f in dm.train_features])
+    mean_dir = torch.nn.functional.normalize(train_feats.mean(0), dim=0)
+    ours, baseline = [], []
+    for i in range(len(dm.eval_dataset)):
+        batch = dict(dm.cached_eval[i], semantic_features=dm.eval_features[i])
+        with torch.no_grad():
+            out = model.get_outputs_for_camera(dm.eval_dataset.cameras[i : i + 1])
+            pts, target = model._semantic_samples(out, batch, 4096, generator=torch.Generator().manual_seed(i))
+            ours.append(torch.nn.functional.cosine_similarity(model.semantic_field(pts), target, dim=-1).mean())
+        baseline.append((target @ mean_dir).mean())
+    ours, baseline = torch.stack(ours).mean().item(), torch.stack(baseline).mean().item()
+    print(f"held-out feature cosine: field {ours:.4f}, mean-feature baseline {baseline:.4f}")
+    assert ours > baseline + 0.01
+    assert "semantic_cosine" in model.get_image_metrics_and_images(out, batch)[0]
+
+
+@pytest.fixture(scope="module")
+def written_run(tmp_path_factory):
+    from siren_ns.io.run_writer import write_nerfstudio_run
+
+    gmap = make_scene(SceneConfig(n_gaussians=4000, sh_degree=2))
+    gmap.features = torch.randn(len(gmap), 16).half()
+    gmap.encoder = "xfeat"
+    out = tmp_path_factory.mktemp("written")
+    return gmap, write_nerfstudio_run(gmap, out / "fused", n_views=6, width=80, height=60)
+
+
+def test_written_run_renders_through_nerfstudio_eval_setup(written_run):
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    gmap, config = written_run
+    assert config.is_file() and config.parent.parent.name == "semantic-splatfacto"
+    _, pipeline, _, _ = eval_setup(config, test_mode="inference")
+    cams = pipeline.datamanager.train_dataset.cameras
+    from siren_ns.method.model import viewmats_from_nerfstudio
+    from siren_ns.render import PinholeCameras
+
+    for i in range(len(cams)):
+        ns_rgb = pipeline.model.get_outputs_for_camera(cams[i : i + 1])["rgb"]
+        c2w = torch.linalg.inv(viewmats_from_nerfstudio(cams[i : i + 1].camera_to_worlds))
+        ours = render_map(gmap, PinholeCameras(c2w, cams[i : i + 1].get_intrinsics_matrices(), 80, 60)).rgb[0]
+        assert psnr(ns_rgb, ours.clamp(0, 1)) >= 40
+    back = read_map(config)
+    assert torch.equal(back.means, gmap.means) and torch.equal(back.features, gmap.features)
+
+
+def test_ns_export_of_written_run_equals_the_map(written_run, tmp_path):
+    gmap, config = written_run
+    subprocess.run([str(BIN / "ns-export"), "gaussian-splat", "--load-config", str(config), "--output-dir",
+                    str(tmp_path)], check=True, capture_output=True, timeout=300)
+    exported = read_ply(tmp_path / "splat.ply")
+    for name in ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "sh_rest"):
+        assert torch.equal(getattr(exported, name), getattr(gmap, name)), name
+    assert exported.features is None  # ns-export drops what splatfacto does not know
+
+
+def test_fused_style_map_trains_from_baked_features(written_run, tmp_path):
+    """A run with baked features and no field (what fusion writes) keeps training; features follow densification."""
+    import yaml
+
+    gmap, config = written_run
+    cfg = yaml.load(config.read_text(), Loader=yaml.Loader)  # our own file: nerfstudio loads it this way
+    cfg.machine.device_type = "cpu"
+    cfg.load_dir = config.parent / "nerfstudio_models"
+    cfg.output_dir = tmp_path
+    cfg.max_num_iterations = 12
+    cfg.steps_per_save = 12
+    cfg.vis = "tensorboard"
+    cfg.pipeline.model.warmup_length = 2
+    cfg.pipeline.model.refine_every = 5
+    cfg.pipeline.model.densify_grad_thresh = 1e-9
+    cfg.pipeline.datamanager.feature_cache_dir = tmp_path / "cache"
+    trainer = train(cfg)
+    model = trainer.pipeline.model
+    assert model.semantic_field is None and model.num_points != len(gmap)
+    assert model.semantic_features.shape == (model.num_points, 16) and not model.semantic_features.requires_grad
+    back = read_map(trainer.base_dir / "config.yml")
+    assert back.features.shape == (len(back), 16)
+
+
+def test_bad_dataset_path_and_encoder_fail_before_training(dataset, tmp_path):
+    cfg = tiny_train_config(tmp_path / "nope", tmp_path, steps=1, cache_dir=tmp_path / "c")
+    with pytest.raises(SemanticSetupError, match="nope: dataset path does not exist"):
+        cfg.pipeline.datamanager.setup(device="cpu")
+    cfg = tiny_train_config(dataset, tmp_path, steps=1, cache_dir=tmp_path / "c")
+    cfg.pipeline.datamanager.encoder = "no-such-encoder"
+    with pytest.raises(SemanticSetupError, match="xfeat"):
+        cfg.pipeline.datamanager.setup(device="cpu")
+
+
+def test_unreadable_image_is_named(dataset, tmp_path):
+    broken = tmp_path / "data"
+    shutil.copytree(dataset, broken)
+    (broken / "images" / "frame_00003.png").write_bytes(b"not a png")
+    cfg = tiny_train_config(broken, tmp_path, steps=1, cache_dir=tmp_path / "c")
+    with pytest.raises(SemanticSetupError, match="frame_00003.png: unreadable image"):
+        cfg.pipeline.datamanager.setup(device="cpu")
+
+
+def test_ns_train_lists_the_method_and_its_options():
+    out = subprocess.run([str(BIN / "ns-train"), "semantic-splatfacto", "--help"], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    text = " ".join(out.stdout.split())
+    assert "semantic-l2-weight" in text and "weight of the squared feature error" in text
+    assert "--pipeline.datamanager.encoder" in text
