@@ -18,7 +18,7 @@ fi
 echo "[setup] creating .venv and installing siren-ns (first run takes a few minutes)"
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 log=.venv/setup.log
-if ! { .venv/bin/python -m pip install --upgrade pip && .venv/bin/python -m pip install -c constraints.txt -e ".[dev]"; } >"$log" 2>&1; then
+if ! { .venv/bin/python -m pip install --upgrade pip && .venv/bin/python -m pip install -c constraints.txt -e ".[dev,clip]"; } >"$log" 2>&1; then
   tail -40 "$log"
   echo "[setup] failed; the whole pip log is in $log" >&2
   exit 1

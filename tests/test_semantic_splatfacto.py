@@ -162,3 +162,34 @@ def test_ns_train_lists_the_method_and_its_options():
     text = " ".join(out.stdout.split())
     assert "semantic-l2-weight" in text and "weight of the squared feature error" in text
     assert "--pipeline.datamanager.encoder" in text
+
+
+def test_viewer_outputs_pca_and_relevancy(written_run):
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    _, config = written_run
+    _, pipeline, _, _ = eval_setup(config, test_mode="inference")
+    model = pipeline.model
+    cam = pipeline.datamanager.train_dataset.cameras[0:1]
+    out = model.get_outputs_for_camera(cam)
+    assert out["semantic_pca"].shape == (60, 80, 3) and "relevancy" not in out
+    assert not hasattr(model, "viewer_query")  # xfeat has no text tower: no text box
+    with pytest.raises(ValueError, match="no text tower"):
+        model.set_semantic_query("a chair")
+    q = torch.nn.functional.normalize(torch.randn(5, 16, generator=torch.Generator().manual_seed(0)), dim=-1)
+    model._query = q  # what set_semantic_query stores: the query and LERF's four negatives
+    rel = model.get_outputs_for_camera(cam)["relevancy"]
+    covered = out["accumulation"][..., 0] > 0.9
+    assert rel.shape == (60, 80, 1) and (rel[covered] > 0).all() and (rel[covered] < 1).all()
+    model.set_semantic_query("")
+    assert "relevancy" not in model.get_outputs_for_camera(cam)
+
+
+def test_text_box_appears_for_encoders_with_text(written_run):
+    from nerfstudio.data.scene_box import SceneBox
+
+    from siren_ns.method.model import SemanticSplatfactoModelConfig
+
+    cfg = SemanticSplatfactoModelConfig(semantic_field=False, feature_dim=8, encoder="openclip", num_random=16)
+    model = cfg.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0] * 3, [1.0] * 3])), num_train_data=1, metadata={})
+    assert model.viewer_query.name == "Semantic query"

@@ -124,13 +124,14 @@ class SemanticSplatfactoModel(SplatfactoModel):
         meta = self.kwargs.get("metadata") or {}
         self.feature_dim = int(self.config.feature_dim or meta.get("semantic_dim") or 0)
         self.encoder_name = self.config.encoder or meta.get("semantic_encoder") or ""
-        if self.feature_dim <= 0:
+        if self.feature_dim <= 0 and self.config.semantic_field:
             raise ValueError("semantic-splatfacto needs a feature width: set --pipeline.model.feature-dim or use "
                              "the semantic datamanager, which takes it from its encoder")
         self.gauss_params[SEMANTIC_PARAM] = Parameter(
             torch.zeros(self.num_points, self.feature_dim, dtype=torch.float16), requires_grad=False
         )
         self.semantic_field: Optional[SemanticField] = None
+        self._add_viewer_controls()
         if self.config.semantic_field:
             c = self.config
             self.semantic_field = SemanticField(
@@ -264,12 +265,75 @@ class SemanticSplatfactoModel(SplatfactoModel):
             outputs.update(self._split_viewer_channels(out.features[0]))
         return outputs
 
-    # Viewer channels are added in the viewer module (method/viewer.py) when it is in use.
+    # --- viewer: PCA colours of the features, and a text query's relevancy -----------------------
+
+    def _current_features(self) -> Optional[Tensor]:
+        """[N, D] per-Gaussian features: ψ(μ) while a field exists, the baked tensor otherwise."""
+        if self.feature_dim == 0:
+            return None
+        if self.semantic_field is not None:
+            return self.semantic_field.query_chunked(self.means.detach())
+        return self.semantic_features.float()
+
     def _viewer_channels(self, keep: Optional[Tensor]) -> Optional[Tensor]:
-        return None
+        """[N', 3 or 4] per-Gaussian channels rendered beside RGB when not training."""
+        from siren_ns.semantics.relevancy import fit_pca_colors, relevancy
+
+        feats = self._current_features()
+        if feats is None:
+            return None
+        if getattr(self, "_pca", None) is None or self._pca_n != len(feats):
+            self._pca, self._pca_n = fit_pca_colors(feats), len(feats)
+        chans = [self._pca(feats)]
+        query = getattr(self, "_query", None)
+        if query is not None:
+            chans.append(relevancy(feats, query[0], query[1:])[:, None])
+        out = torch.cat(chans, -1)
+        return out if keep is None else out[keep]
 
     def _split_viewer_channels(self, feats: Tensor) -> Dict[str, Tensor]:
-        return {}
+        out = {"semantic_pca": feats[..., :3].clamp(0, 1)}
+        if feats.shape[-1] > 3:
+            out["relevancy"] = feats[..., 3:4]
+        return out
+
+    def set_semantic_query(self, text: str) -> None:
+        """Embed `text` (and LERF's canonical negatives) with the map's encoder; renders then include
+        a `relevancy` output. An empty text clears it. Needs an encoder with a text tower (CLIP)."""
+        from siren_ns.semantics import get_encoder
+        from siren_ns.semantics.relevancy import CANONICAL_NEGATIVES
+
+        if not text.strip():
+            self._query = None
+            return
+        encoder = get_encoder(self.encoder_name)
+        if not encoder.has_text:
+            raise ValueError(f"encoder {self.encoder_name!r} has no text tower: text queries need 'openclip'")
+        self._query = encoder.encode_text([text.strip(), *CANONICAL_NEGATIVES]).to(self.device)
+
+    def _add_viewer_controls(self) -> None:
+        """A text box in ns-viewer for semantic queries, when the encoder can embed text."""
+        from nerfstudio.viewer.viewer_elements import ViewerText
+
+        from siren_ns.semantics import encoder_has_text
+
+        try:
+            has_text = bool(self.encoder_name) and encoder_has_text(self.encoder_name)
+        except ValueError:  # an encoder this installation does not know: no text box
+            has_text = False
+        if not has_text:
+            return
+
+        def on_change(element) -> None:
+            try:
+                self.set_semantic_query(element.value)
+            except Exception as e:  # noqa: BLE001 - shown in the viewer's console, never fatal there
+                from nerfstudio.utils.rich_utils import CONSOLE
+
+                CONSOLE.print(f"[bold red]semantic query failed: {e}")
+
+        self.viewer_query = ViewerText("Semantic query", "", cb_hook=on_change,
+                                       hint="text to score every Gaussian against (LERF relevancy)")
 
     # --- semantic loss --------------------------------------------------------------------------
 

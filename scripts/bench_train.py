@@ -1,0 +1,279 @@
+#!/usr/bin/env python3
+"""Time per training iteration: our semantic-splatfacto against nerfstudio's stock splatfacto.
+
+Both are trained through nerfstudio's own Trainer (TrainerConfig.setup(); trainer.setup();
+trainer.train(), vis="tensorboard", as ns-train does) on the same data, downscale factor, seed and
+number of iterations. Each method runs in its own subprocess, so that its peak GPU memory is its own.
+
+Timed: from the first BEFORE_TRAIN_ITERATION callback to the last AFTER_TRAIN_ITERATION callback of
+every step (pipeline callbacks, forward, loss, backward, optimizer steps, densification), with
+torch.cuda.synchronize() at both ends; mean (and median) over the steps after --warmup. The one-off
+set-up (image loading and undistortion, our 2D feature extraction, into a fresh cache) is timed
+separately and not counted. `loop_ms` is the wall time from one step's start to the next's, which
+also holds nerfstudio's logging and eval checks.
+
+Peak memory: torch.cuda.max_memory_allocated, reset after set-up (`peak_train_mib`); the peak of
+set-up alone is `peak_setup_mib`.
+
+    python scripts/bench_train.py --data /path/to/fox --downscale 4 --iters 600 --json out.json
+    python scripts/bench_train.py --device cpu --data fox --downscale 8 --iters 5   # ours only
+
+Stock splatfacto calls .cuda(), so on a CPU only semantic-splatfacto runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from copy import deepcopy
+from pathlib import Path
+
+METHODS = ("splatfacto", "semantic-splatfacto")
+BIG = 10**9
+
+
+def build_config(method: str, data: Path, downscale: int, iters: int, device: str, out_dir: Path,
+                 cache_dir: Path, seed: int, encoder: str):
+    if method == "splatfacto":
+        from nerfstudio.configs.method_configs import method_configs
+
+        cfg = deepcopy(method_configs["splatfacto"])
+    elif method == "semantic-splatfacto":
+        from siren_ns.method.config import semantic_splatfacto_config
+
+        cfg = semantic_splatfacto_config()
+        cfg.pipeline.datamanager.feature_cache_dir = cache_dir
+        cfg.pipeline.datamanager.encoder = encoder
+    else:
+        raise ValueError(method)
+    cfg.machine.device_type = device
+    cfg.machine.seed = seed
+    cfg.machine.num_devices = 1
+    cfg.max_num_iterations = iters
+    cfg.steps_per_save = BIG
+    cfg.steps_per_eval_batch = BIG
+    cfg.steps_per_eval_image = BIG
+    cfg.steps_per_eval_all_images = BIG
+    cfg.save_only_latest_checkpoint = True
+    cfg.vis = "tensorboard"
+    cfg.viewer.quit_on_train_completion = True
+    cfg.output_dir = out_dir
+    cfg.data = data
+    dm = cfg.pipeline.datamanager
+    dm.data = data
+    dm.dataparser.data = data
+    dm.dataparser.downscale_factor = downscale
+    return cfg
+
+
+def _sync(device: str) -> None:
+    if device == "cuda":
+        import torch
+
+        torch.cuda.synchronize()
+
+
+def worker(args) -> dict:
+    """Train one method in this process; return its measurements."""
+    import torch
+    from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
+
+    from siren_ns.method.model import _no_lpips_download  # LPIPS needs AlexNet weights (a download)
+
+    device = args.device
+    tmp = Path(tempfile.mkdtemp(prefix=f"bench_{args.worker}_"))
+    cfg = build_config(args.worker, Path(args.data), args.downscale, args.iters, device, tmp / "runs",
+                       tmp / "features", args.seed, args.encoder)
+    cfg.set_timestamp()
+    cfg.save_config()
+    if device == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    t0 = time.perf_counter()
+    trainer = cfg.setup(local_rank=0, world_size=1)
+    with _no_lpips_download():
+        trainer.setup()
+    _sync(device)
+    setup_s = time.perf_counter() - t0
+    peak_setup = torch.cuda.max_memory_allocated() if device == "cuda" else 0
+    n_start = trainer.pipeline.model.num_points
+
+    starts: dict[int, float] = {}
+    iter_s: dict[int, float] = {}
+    counts: dict[int, int] = {}
+
+    def begin(step: int) -> None:
+        _sync(device)
+        starts[step] = time.perf_counter()
+
+    def end(step: int) -> None:
+        _sync(device)
+        iter_s[step] = time.perf_counter() - starts[step]
+        counts[step] = trainer.pipeline.model.num_points
+        if args.progress and (step + 1) % args.progress == 0:
+            print(f"  [{args.worker}] step {step + 1}/{args.iters}: {iter_s[step] * 1e3:.2f} ms, "
+                  f"{counts[step]} Gaussians", flush=True)
+
+    trainer.callbacks.insert(0, TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], begin))
+    trainer.callbacks.append(TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], end))
+    if device == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    t1 = time.perf_counter()
+    trainer.train()
+    _sync(device)
+    train_s = time.perf_counter() - t1
+
+    steps = sorted(iter_s)
+    timed = [s for s in steps if s >= args.warmup] or steps
+    ms = [iter_s[s] * 1e3 for s in timed]
+    begins = [starts[s] for s in steps]
+    loop_ms = [(b - a) * 1e3 for a, b, s in zip(begins, begins[1:], steps[1:]) if s > args.warmup]
+    windows = {}
+    for lo in range(0, args.iters, args.window):
+        w = [iter_s[s] * 1e3 for s in steps if lo <= s < lo + args.window]
+        if w:
+            windows[f"{lo}-{min(lo + args.window, args.iters) - 1}"] = {
+                "mean_ms": statistics.fmean(w), "gaussians_end": counts[min(lo + args.window, args.iters) - 1]
+                if (min(lo + args.window, args.iters) - 1) in counts else None}
+    model = trainer.pipeline.model
+    result = {
+        "method": args.worker,
+        "device": device,
+        "device_name": torch.cuda.get_device_name() if device == "cuda" else "cpu",
+        "iters": args.iters,
+        "warmup": args.warmup,
+        "timed_steps": len(ms),
+        "iter_ms_mean": statistics.fmean(ms),
+        "iter_ms_median": statistics.median(ms),
+        "iter_ms_min": min(ms),
+        "iter_ms_max": max(ms),
+        "loop_ms_mean": statistics.fmean(loop_ms) if loop_ms else None,
+        "windows": windows,
+        "setup_s": setup_s,
+        "train_s": train_s,
+        "peak_setup_mib": peak_setup / 2**20,
+        "peak_train_mib": (torch.cuda.max_memory_allocated() / 2**20) if device == "cuda" else None,
+        "gaussians_start": n_start,
+        "gaussians_end": model.num_points,
+        "gaussians_mean_timed": statistics.fmean(counts[s] for s in timed),
+        "image_hw": list(trainer.pipeline.datamanager.cached_train[0]["image"].shape[:2]),
+        "n_train_images": len(trainer.pipeline.datamanager.train_dataset),
+        "torch": torch.__version__,
+    }
+    if args.worker == "semantic-splatfacto":
+        result["semantic_field_impl"] = getattr(model.semantic_field, "implementation", None)
+        result["feature_dim"] = model.feature_dim
+    if args.list_modules:
+        import importlib.metadata as md
+
+        pd = md.packages_distributions()
+        tops = sorted({m.split(".")[0] for m in list(sys.modules)})
+        result["distributions"] = sorted({d for m in tops for d in pd.get(m, [])}, key=str.lower)
+    return result
+
+
+def table(results: list[dict]) -> str:
+    by = {r["method"]: r for r in results}
+    rows = ["| method | ms/iter (mean) | median | loop ms | peak train MiB | peak setup MiB | Gaussians start → end | set-up s |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for m in METHODS:
+        r = by.get(m)
+        if r is None:
+            continue
+        pk = "—" if r["peak_train_mib"] is None else f"{r['peak_train_mib']:.0f}"
+        ps = "—" if r["device"] != "cuda" else f"{r['peak_setup_mib']:.0f}"
+        lp = "—" if r["loop_ms_mean"] is None else f"{r['loop_ms_mean']:.2f}"
+        rows.append(f"| {m} | {r['iter_ms_mean']:.2f} | {r['iter_ms_median']:.2f} | {lp} | {pk} | {ps} | "
+                    f"{r['gaussians_start']} → {r['gaussians_end']} | {r['setup_s']:.1f} |")
+    if "splatfacto" in by and "semantic-splatfacto" in by:
+        a, b = by["semantic-splatfacto"], by["splatfacto"]
+        rows.append("")
+        rows.append(f"ratio semantic-splatfacto / splatfacto: {a['iter_ms_mean'] / b['iter_ms_mean']:.3f}x (mean), "
+                    f"{a['iter_ms_median'] / b['iter_ms_median']:.3f}x (median); goal ≤ 1.3x")
+    r0 = results[0]
+    rows.append(f"device {r0['device_name']}, torch {r0['torch']}, {r0['iters']} iterations, mean over steps ≥ "
+                f"{r0['warmup']}, images {r0['image_hw'][1]}x{r0['image_hw'][0]} ({r0['n_train_images']} train)")
+    return "\n".join(rows)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, required=True, help="nerfstudio dataset folder (transforms.json, images_N/)")
+    p.add_argument("--downscale", type=int, default=4)
+    p.add_argument("--iters", type=int, default=600)
+    p.add_argument("--warmup", type=int, default=100, help="steps left out of the mean")
+    p.add_argument("--window", type=int, default=100, help="steps per window in the per-window means")
+    p.add_argument("--seed", type=int, default=42)
+    p.add_argument("--encoder", default="xfeat")
+    p.add_argument("--device", default=None, help="cuda or cpu (default: cuda if available)")
+    p.add_argument("--methods", default=None, help="comma-separated (default: both on CUDA, ours only on CPU)")
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--progress", type=int, default=100, help="print every this many steps (0: never)")
+    p.add_argument("--timeout", type=float, default=None, help="seconds per method's subprocess")
+    p.add_argument("--list-modules", action="store_true", help="record the distributions imported (JSON)")
+    p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--worker-json", type=Path, default=None, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.device is None:
+        import torch
+
+        args.device = "cuda" if torch.cuda.is_available() else "cpu"
+    args.data = args.data.resolve()
+
+    if args.worker:
+        result = worker(args)
+        args.worker_json.write_text(json.dumps(result, indent=2))
+        return
+
+    if args.methods:
+        methods = [m.strip() for m in args.methods.split(",")]
+    else:
+        methods = list(METHODS) if args.device == "cuda" else ["semantic-splatfacto"]
+    if args.device != "cuda" and "splatfacto" in methods:
+        sys.exit("stock splatfacto calls .cuda(): it cannot run on a CPU")
+    if args.device != "cuda":
+        print("CPU: stock splatfacto cannot run here (it calls .cuda()); timing semantic-splatfacto only", flush=True)
+
+    results, failures = [], {}
+    for m in methods:
+        with tempfile.TemporaryDirectory() as d:
+            wj = Path(d) / "result.json"
+            cmd = [sys.executable, os.path.abspath(__file__), "--worker", m, "--worker-json", str(wj),
+                   "--data", str(args.data), "--downscale", str(args.downscale), "--iters", str(args.iters),
+                   "--warmup", str(args.warmup), "--window", str(args.window), "--seed", str(args.seed),
+                   "--encoder", args.encoder, "--device", args.device, "--progress", str(args.progress)]
+            if args.list_modules:
+                cmd.append("--list-modules")
+            print(f"== {m}: {args.iters} iterations on {args.device}", flush=True)
+            t0 = time.perf_counter()
+            try:
+                rc = subprocess.run(cmd, timeout=args.timeout).returncode
+            except subprocess.TimeoutExpired:
+                rc = "timeout"
+            print(f"== {m}: exit {rc} after {time.perf_counter() - t0:.1f} s", flush=True)
+            if rc == 0 and wj.is_file():
+                results.append(json.loads(wj.read_text()))
+            else:
+                failures[m] = rc
+    out = {"results": results, "failures": failures, "args": {k: str(v) for k, v in vars(args).items()}}
+    if len(results) == 2:
+        a, b = results[methods.index("semantic-splatfacto")], results[methods.index("splatfacto")]
+        out["ratio_mean"] = a["iter_ms_mean"] / b["iter_ms_mean"]
+        out["ratio_median"] = a["iter_ms_median"] / b["iter_ms_median"]
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=2))
+    if results:
+        print(table(results))
+    if failures:
+        print(f"FAILED: {failures}")
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,58 @@
+"""Slow: semantic-splatfacto on the real fox capture at 1/8 resolution, CPU, capped iterations.
+
+    ./scripts/test.sh -m slow -s tests/test_fox_slow.py
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from train_utils import tiny_train_config, train
+
+FOX = Path(os.environ.get("SIREN_FOX_DATA", Path(__file__).resolve().parents[2] / "shared" / "data" / "fox"))
+STEPS = int(os.environ.get("SIREN_FOX_STEPS", "500"))
+
+
+@pytest.mark.slow
+def test_fox_images8_heldout_psnr_and_feature_cosine(tmp_path):
+    if not (FOX / "transforms.json").is_file():
+        pytest.skip(f"fox capture not found at {FOX} (set SIREN_FOX_DATA)")
+    data = tmp_path / "fox"
+    data.mkdir()
+    shutil.copy(FOX / "transforms.json", data / "transforms.json")
+    shutil.copytree(FOX / "images_8", data / "images_8")
+    cfg = tiny_train_config(data, tmp_path / "runs", steps=STEPS, cache_dir=tmp_path / "cache",
+                            sh_degree=3, random_init=True, num_random=5000, random_scale=1.5,
+                            warmup_length=300, refine_every=100, num_downscales=0, hash_log2_size=17,
+                            hash_levels=16, hash_max_res=1024)
+    dp = cfg.pipeline.datamanager.dataparser
+    dp.downscale_factor = 8
+    dp.orientation_method, dp.center_method, dp.auto_scale_poses = "up", "poses", True  # nerfstudio's defaults
+    dp.eval_mode, dp.eval_interval = "interval", 8
+    t0 = time.perf_counter()
+    trainer = train(cfg)
+    seconds = time.perf_counter() - t0
+    model, dm = trainer.pipeline.model, trainer.pipeline.datamanager
+    model.eval()
+    psnrs, cosines = [], []
+    for i in range(len(dm.eval_dataset)):
+        batch = dict(dm.cached_eval[i], semantic_features=dm.eval_features[i])
+        with torch.no_grad():
+            out = model.get_outputs_for_camera(dm.eval_dataset.cameras[i : i + 1])
+            metrics, _ = model.get_image_metrics_and_images(out, batch)
+        psnrs.append(metrics["psnr"])
+        cosines.append(metrics["semantic_cosine"])
+    psnr = torch.tensor(psnrs)
+    cos = torch.tensor(cosines)
+    report = {"steps": STEPS, "train_seconds": seconds, "gaussians": model.num_points,
+              "heldout_psnr_mean": psnr.mean().item(), "heldout_psnr_std": psnr.std().item(),
+              "heldout_feature_cosine_mean": cos.mean().item(), "n_eval": len(psnrs)}
+    print(json.dumps(report, indent=2))
+    assert psnr.mean() > 15 and cos.mean() > 0.5
