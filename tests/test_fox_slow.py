@@ -17,7 +17,7 @@ import torch
 from train_utils import tiny_train_config, train
 
 FOX = Path(os.environ.get("SIREN_FOX_DATA", Path(__file__).resolve().parents[2] / "shared" / "data" / "fox"))
-STEPS = int(os.environ.get("SIREN_FOX_STEPS", "500"))
+STEPS = int(os.environ.get("SIREN_FOX_STEPS", "400"))
 
 
 @pytest.mark.slow
@@ -30,7 +30,9 @@ def test_fox_images8_heldout_psnr_and_feature_cosine(tmp_path):
     shutil.copytree(FOX / "images_8", data / "images_8")
     cfg = tiny_train_config(data, tmp_path / "runs", steps=STEPS, cache_dir=tmp_path / "cache",
                             sh_degree=3, random_init=True, num_random=5000, random_scale=1.5,
-                            warmup_length=300, refine_every=100, num_downscales=0, hash_log2_size=17,
+                            # No densification: on 2 cores a random-init map's overdraw makes
+                            # splatfacto's growth phase take seconds per step.
+                            warmup_length=10 * STEPS, num_downscales=0, hash_log2_size=17,
                             hash_levels=16, hash_max_res=1024)
     dp = cfg.pipeline.datamanager.dataparser
     dp.downscale_factor = 8

@@ -146,6 +146,17 @@ def test_bad_dataset_path_and_encoder_fail_before_training(dataset, tmp_path):
         cfg.pipeline.datamanager.setup(device="cpu")
 
 
+def test_missing_clip_weights_fail_before_training_and_name_the_offline_encoder(dataset, tmp_path, monkeypatch):
+    pytest.importorskip("open_clip")
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hf" / "hub"))
+    cfg = tiny_train_config(dataset, tmp_path, steps=1, cache_dir=tmp_path / "c")
+    cfg.pipeline.datamanager.encoder = "openclip"
+    with pytest.raises(SemanticSetupError, match="CLIP weights .* missing(.|\n)*encoder xfeat"):
+        cfg.pipeline.datamanager.setup(device="cpu")
+
+
 def test_unreadable_image_is_named(dataset, tmp_path):
     broken = tmp_path / "data"
     shutil.copytree(dataset, broken)

@@ -20,6 +20,7 @@ def tiny_train_config(data: Path, output_dir: Path, steps: int, cache_dir: Path,
     dm = cfg.pipeline.datamanager
     dm.data = data
     dm.feature_cache_dir = cache_dir
+    dm.encoder = "xfeat"
     dm.dataparser.orientation_method = "none"
     dm.dataparser.center_method = "none"
     dm.dataparser.auto_scale_poses = False

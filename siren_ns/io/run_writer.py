@@ -37,6 +37,7 @@ def _run_config(gmap: GaussianMap, output_dir: Path, experiment: str, timestamp:
     cfg.data = data
     dm = cfg.pipeline.datamanager
     dm.data = data
+    dm.encoder = gmap.encoder or "xfeat"  # only built if the run is trained further
     dp = dm.dataparser
     dp.orientation_method, dp.center_method, dp.auto_scale_poses, dp.scale_factor = "none", "none", False, 1.0
     dp.load_3D_points = False

@@ -44,9 +44,9 @@ class SemanticDatamanagerConfig(FullImageDatamanagerConfig):
     """nerfstudio's full-image datamanager plus per-image semantic features."""
 
     _target: Type = field(default_factory=lambda: SemanticDatamanager)
-    encoder: str = "xfeat"
-    """2D feature encoder (see siren_ns.semantics.available_encoders()): 'openclip' needs CLIP weights;
-    'xfeat' ships its weights and works offline."""
+    encoder: str = "openclip"
+    """2D feature encoder: 'openclip' (CLIP ViT-B-16, text queries; weights from open_clip's cache or a
+    download) or 'xfeat' (local descriptors, weights ship with the package, offline, no text)."""
     encoder_weights: Optional[Path] = None
     """Local weights file for encoders that need one (openclip); default: open_clip's cache."""
     feature_cache_dir: Path = field(default_factory=default_feature_cache)
@@ -57,26 +57,29 @@ class SemanticDatamanager(FullImageDatamanager):
     config: SemanticDatamanagerConfig
 
     def __init__(self, config: SemanticDatamanagerConfig, *args, test_mode: str = "val", **kwargs):
-        from siren_ns.semantics import EncoderWeightsMissing, get_encoder
-
         data = config.data if config.data is not None else config.dataparser.data
         if data is None or not Path(data).exists():
             raise SemanticSetupError(f"{data}: dataset path does not exist")
-        options = {} if config.encoder_weights is None else {"weights": str(config.encoder_weights)}
-        try:
-            self.encoder = get_encoder(config.encoder, **options)
-        except (ValueError, EncoderWeightsMissing) as e:
-            raise SemanticSetupError(str(e)) from None
         super().__init__(config, *args, test_mode=test_mode, **kwargs)
         if test_mode == "val":  # training: fail on bad images or missing weights now, not at step 0
             _check_images(self.train_dataparser_outputs.image_filenames)
-            try:
-                self.train_features
-            except EncoderWeightsMissing as e:
-                raise SemanticSetupError(str(e)) from None
-        # The pipeline hands this metadata to the model, which sizes its field from it.
-        self.train_dataset.metadata["semantic_dim"] = self.encoder.dim
-        self.train_dataset.metadata["semantic_encoder"] = self.encoder.name
+            # The pipeline hands this metadata to the model, which sizes its field from it.
+            self.train_dataset.metadata["semantic_dim"] = self.encoder.dim
+            self.train_dataset.metadata["semantic_encoder"] = self.encoder.name
+            self.train_features  # noqa: B018 - computed (or read from the cache) before step 0
+
+    @cached_property
+    def encoder(self):
+        """Built on first use: viewing or exporting a run needs no encoder (nor its weights)."""
+        from siren_ns.semantics import EncoderWeightsMissing, get_encoder
+
+        options = {} if self.config.encoder_weights is None else {"weights": str(self.config.encoder_weights)}
+        try:
+            return get_encoder(self.config.encoder, **options)
+        except ValueError as e:
+            raise SemanticSetupError(str(e)) from None
+        except EncoderWeightsMissing as e:
+            raise SemanticSetupError(f"{e}\n  Or train with --pipeline.datamanager.encoder xfeat") from None
 
     def _features(self, cached: List[Dict]) -> List[torch.Tensor]:
         from siren_ns.semantics.cache import FeatureCache
