@@ -204,3 +204,36 @@ def test_text_box_appears_for_encoders_with_text(written_run):
     cfg = SemanticSplatfactoModelConfig(semantic_field=False, feature_dim=8, encoder="openclip", num_random=16)
     model = cfg.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0] * 3, [1.0] * 3])), num_train_data=1, metadata={})
     assert model.viewer_query.name == "Semantic query"
+
+
+def test_ns_viewer_serves_a_written_run(written_run):
+    """ns-viewer loads the run on a CPU and serves it (it runs until stopped)."""
+    import socket
+    import time
+
+    _, config = written_run
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen(
+        [str(BIN / "ns-viewer"), "--load-config", str(config), "--viewer.websocket-port", str(port),
+         "--viewer.websocket-host", "127.0.0.1"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        deadline = time.time() + 240
+        served = False
+        while time.time() < deadline and proc.poll() is None:
+            try:
+                with socket.create_connection(("127.0.0.1", port), timeout=1):
+                    served = True
+                    break
+            except OSError:
+                time.sleep(1)
+        assert served, f"ns-viewer did not serve (exit {proc.poll()}):\n{proc.stdout.read()[-3000:] if proc.poll() is not None else ''}"
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
