@@ -129,10 +129,11 @@ def worker(args) -> dict:
     train_s = time.perf_counter() - t1
 
     steps = sorted(iter_s)
-    timed = [s for s in steps if s >= args.warmup] or steps
+    warmup = args.warmup if any(s >= args.warmup for s in steps) else 0  # tiny dry runs: time every step
+    timed = [s for s in steps if s >= warmup]
     ms = [iter_s[s] * 1e3 for s in timed]
     begins = [starts[s] for s in steps]
-    loop_ms = [(b - a) * 1e3 for a, b, s in zip(begins, begins[1:], steps[1:]) if s > args.warmup]
+    loop_ms = [(b - a) * 1e3 for a, b, s in zip(begins, begins[1:], steps[1:]) if s > warmup]
     windows = {}
     for lo in range(0, args.iters, args.window):
         w = [iter_s[s] * 1e3 for s in steps if lo <= s < lo + args.window]
@@ -146,7 +147,7 @@ def worker(args) -> dict:
         "device": device,
         "device_name": torch.cuda.get_device_name() if device == "cuda" else "cpu",
         "iters": args.iters,
-        "warmup": args.warmup,
+        "warmup": warmup,
         "timed_steps": len(ms),
         "iter_ms_mean": statistics.fmean(ms),
         "iter_ms_median": statistics.median(ms),

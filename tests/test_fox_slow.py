@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from train_utils import tiny_train_config, train
+from siren_ns.bench.training import heldout_metrics, small_train_config, train
 
 FOX = Path(os.environ.get("SIREN_FOX_DATA", Path(__file__).resolve().parents[2] / "shared" / "data" / "fox"))
 STEPS = int(os.environ.get("SIREN_FOX_STEPS", "400"))
@@ -28,7 +28,7 @@ def test_fox_images8_heldout_psnr_and_feature_cosine(tmp_path):
     data.mkdir()
     shutil.copy(FOX / "transforms.json", data / "transforms.json")
     shutil.copytree(FOX / "images_8", data / "images_8")
-    cfg = tiny_train_config(data, tmp_path / "runs", steps=STEPS, cache_dir=tmp_path / "cache",
+    cfg = small_train_config(data, tmp_path / "runs", steps=STEPS, cache_dir=tmp_path / "cache",
                             sh_degree=3, random_init=True, num_random=5000, random_scale=1.5,
                             # No densification: on 2 cores a random-init map's overdraw makes
                             # splatfacto's growth phase take seconds per step.
@@ -41,20 +41,10 @@ def test_fox_images8_heldout_psnr_and_feature_cosine(tmp_path):
     t0 = time.perf_counter()
     trainer = train(cfg)
     seconds = time.perf_counter() - t0
-    model, dm = trainer.pipeline.model, trainer.pipeline.datamanager
-    model.eval()
-    psnrs, cosines = [], []
-    for i in range(len(dm.eval_dataset)):
-        batch = dict(dm.cached_eval[i], semantic_features=dm.eval_features[i])
-        with torch.no_grad():
-            out = model.get_outputs_for_camera(dm.eval_dataset.cameras[i : i + 1])
-            metrics, _ = model.get_image_metrics_and_images(out, batch)
-        psnrs.append(metrics["psnr"])
-        cosines.append(metrics["semantic_cosine"])
-    psnr = torch.tensor(psnrs)
-    cos = torch.tensor(cosines)
-    report = {"steps": STEPS, "train_seconds": seconds, "gaussians": model.num_points,
+    m = heldout_metrics(trainer)
+    psnr = torch.tensor(m["psnr_per_image"])
+    report = {"steps": STEPS, "train_seconds": seconds, "gaussians": trainer.pipeline.model.num_points,
               "heldout_psnr_mean": psnr.mean().item(), "heldout_psnr_std": psnr.std().item(),
-              "heldout_feature_cosine_mean": cos.mean().item(), "n_eval": len(psnrs)}
+              "heldout_feature_cosine_mean": m["feature_cosine"], "n_eval": len(psnr)}
     print(json.dumps(report, indent=2))
-    assert psnr.mean() > 15 and cos.mean() > 0.5
+    assert psnr.mean() > 15 and m["feature_cosine"] > 0.5

@@ -18,7 +18,7 @@ from siren_ns.io import read_map, read_ply
 from siren_ns.method.datamanager import SemanticSetupError
 from siren_ns.render import render_map
 
-from train_utils import tiny_train_config, train
+from siren_ns.bench.training import small_train_config, train
 
 BIN = Path(sys.executable).parent
 
@@ -33,7 +33,7 @@ def dataset(tmp_path_factory):
 @pytest.fixture(scope="module")
 def trained(dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("runs")
-    cfg = tiny_train_config(dataset, out, steps=80, cache_dir=out / "cache")
+    cfg = small_train_config(dataset, out, steps=80, cache_dir=out / "cache")
     return train(cfg)
 
 
@@ -137,10 +137,10 @@ def test_fused_style_map_trains_from_baked_features(written_run, tmp_path):
 
 
 def test_bad_dataset_path_and_encoder_fail_before_training(dataset, tmp_path):
-    cfg = tiny_train_config(tmp_path / "nope", tmp_path, steps=1, cache_dir=tmp_path / "c")
+    cfg = small_train_config(tmp_path / "nope", tmp_path, steps=1, cache_dir=tmp_path / "c")
     with pytest.raises(SemanticSetupError, match="nope: dataset path does not exist"):
         cfg.pipeline.datamanager.setup(device="cpu")
-    cfg = tiny_train_config(dataset, tmp_path, steps=1, cache_dir=tmp_path / "c")
+    cfg = small_train_config(dataset, tmp_path, steps=1, cache_dir=tmp_path / "c")
     cfg.pipeline.datamanager.encoder = "no-such-encoder"
     with pytest.raises(SemanticSetupError, match="xfeat"):
         cfg.pipeline.datamanager.setup(device="cpu")
@@ -151,7 +151,7 @@ def test_missing_clip_weights_fail_before_training_and_name_the_offline_encoder(
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hf" / "hub"))
-    cfg = tiny_train_config(dataset, tmp_path, steps=1, cache_dir=tmp_path / "c")
+    cfg = small_train_config(dataset, tmp_path, steps=1, cache_dir=tmp_path / "c")
     cfg.pipeline.datamanager.encoder = "openclip"
     with pytest.raises(SemanticSetupError, match="CLIP weights .* missing(.|\n)*encoder xfeat"):
         cfg.pipeline.datamanager.setup(device="cpu")
@@ -161,7 +161,7 @@ def test_unreadable_image_is_named(dataset, tmp_path):
     broken = tmp_path / "data"
     shutil.copytree(dataset, broken)
     (broken / "images" / "frame_00003.png").write_bytes(b"not a png")
-    cfg = tiny_train_config(broken, tmp_path, steps=1, cache_dir=tmp_path / "c")
+    cfg = small_train_config(broken, tmp_path, steps=1, cache_dir=tmp_path / "c")
     with pytest.raises(SemanticSetupError, match="frame_00003.png: unreadable image"):
         cfg.pipeline.datamanager.setup(device="cpu")
 

@@ -1,4 +1,5 @@
-"""Training semantic-splatfacto through nerfstudio's own Trainer, small and fast, for tests."""
+"""Training semantic-splatfacto through nerfstudio's own Trainer, small and fast (tests, benchmarks),
+and its held-out evaluation."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from pathlib import Path
 from siren_ns.method.config import semantic_splatfacto_config
 
 
-def tiny_train_config(data: Path, output_dir: Path, steps: int, cache_dir: Path, **model_overrides):
+def small_train_config(data: Path, output_dir: Path, steps: int, cache_dir: Path, **model_overrides):
     cfg = semantic_splatfacto_config()
     cfg.machine.device_type = "cpu"
     cfg.max_num_iterations = steps
@@ -41,9 +42,29 @@ def tiny_train_config(data: Path, output_dir: Path, steps: int, cache_dir: Path,
 
 
 def train(cfg):
+    """Run nerfstudio's Trainer as ns-train does (timestamp, config.yml, setup, train)."""
     cfg.set_timestamp()
     cfg.save_config()
     trainer = cfg.setup(local_rank=0, world_size=1)
     trainer.setup()
     trainer.train()
     return trainer
+
+
+def heldout_metrics(trainer) -> dict:
+    """Mean held-out PSNR and feature cosine (ψ at back-projected pixels vs the image's features)
+    over the eval split, with per-image lists."""
+    import torch
+
+    model, dm = trainer.pipeline.model, trainer.pipeline.datamanager
+    model.eval()
+    psnr, cosine = [], []
+    for i in range(len(dm.eval_dataset)):
+        batch = dict(dm.cached_eval[i], semantic_features=dm.eval_features[i])
+        with torch.no_grad():
+            out = model.get_outputs_for_camera(dm.eval_dataset.cameras[i : i + 1])
+            metrics, _ = model.get_image_metrics_and_images(out, batch)
+        psnr.append(metrics["psnr"])
+        cosine.append(metrics["semantic_cosine"])
+    return {"psnr": sum(psnr) / len(psnr), "feature_cosine": sum(cosine) / len(cosine),
+            "psnr_per_image": psnr, "feature_cosine_per_image": cosine}
