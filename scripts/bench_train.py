@@ -38,8 +38,17 @@ METHODS = ("splatfacto", "semantic-splatfacto")
 BIG = 10**9
 
 
+def _parse(value: str):
+    for cast in (int, float):
+        try:
+            return cast(value)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(value.lower(), value)
+
+
 def build_config(method: str, data: Path, downscale: int, iters: int, device: str, out_dir: Path,
-                 cache_dir: Path, seed: int, encoder: str):
+                 cache_dir: Path, seed: int, encoder: str, model_sets=()):
     if method == "splatfacto":
         from nerfstudio.configs.method_configs import method_configs
 
@@ -50,6 +59,11 @@ def build_config(method: str, data: Path, downscale: int, iters: int, device: st
         cfg = semantic_splatfacto_config()
         cfg.pipeline.datamanager.feature_cache_dir = cache_dir
         cfg.pipeline.datamanager.encoder = encoder
+        for kv in model_sets:
+            key, value = kv.split("=", 1)
+            if not hasattr(cfg.pipeline.model, key):
+                raise ValueError(f"--set {kv}: the model config has no field {key!r}")
+            setattr(cfg.pipeline.model, key, _parse(value))
     else:
         raise ValueError(method)
     cfg.machine.device_type = device
@@ -89,7 +103,7 @@ def worker(args) -> dict:
     device = args.device
     tmp = Path(tempfile.mkdtemp(prefix=f"bench_{args.worker}_"))
     cfg = build_config(args.worker, Path(args.data), args.downscale, args.iters, device, tmp / "runs",
-                       tmp / "features", args.seed, args.encoder)
+                       tmp / "features", args.seed, args.encoder, args.set)
     cfg.set_timestamp()
     cfg.save_config()
     if device == "cuda":
@@ -167,6 +181,7 @@ def worker(args) -> dict:
         "torch": torch.__version__,
     }
     if args.worker == "semantic-splatfacto":
+        result["model_overrides"] = list(args.set)
         result["semantic_field_impl"] = getattr(model.semantic_field, "implementation", None)
         result["feature_dim"] = model.feature_dim
     if args.list_modules:
@@ -213,6 +228,8 @@ def main() -> None:
     p.add_argument("--encoder", default="xfeat")
     p.add_argument("--device", default=None, help="cuda or cpu (default: cuda if available)")
     p.add_argument("--methods", default=None, help="comma-separated (default: both on CUDA, ours only on CPU)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a semantic-splatfacto model config field (repeatable)")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--progress", type=int, default=100, help="print every this many steps (0: never)")
     p.add_argument("--timeout", type=float, default=None, help="seconds per method's subprocess")
@@ -250,6 +267,8 @@ def main() -> None:
                    "--encoder", args.encoder, "--device", args.device, "--progress", str(args.progress)]
             if args.list_modules:
                 cmd.append("--list-modules")
+            for kv in args.set:
+                cmd += ["--set", kv]
             print(f"== {m}: {args.iters} iterations on {args.device}", flush=True)
             t0 = time.perf_counter()
             try:

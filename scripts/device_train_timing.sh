@@ -51,6 +51,14 @@ python3 scripts/bench_train.py --data .fox --downscale 4 --iters "$ITERS" --json
 rc=$?
 echo "$ITERS-iteration pair: exit $rc at $(elapsed) s"
 
+# Cheaper semantic settings, each against the baseline above (VARIANTS="a b" with ';'-joined --set lists).
+for v in ${VARIANTS:-}; do
+  sets=(); IFS=';' read -ra kvs <<< "$v"; for kv in "${kvs[@]}"; do sets+=(--set "$kv"); done
+  python3 scripts/bench_train.py --data .fox --downscale 4 --iters "$ITERS" --methods semantic-splatfacto "${sets[@]}" \
+    --json "$OUT/train_timing_${v//[^a-zA-Z0-9_=]/_}.json" --timeout 120 --progress 0
+  echo "variant $v: exit $? at $(elapsed) s"
+done
+
 # A longer pair past splatfacto's warm-up (densification every 100 steps from step 500), if time allows.
 left=$(( 540 - $(elapsed) ))
 if [ "$rc" = 0 ] && [ "$left" -gt 230 ]; then

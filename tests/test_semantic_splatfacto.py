@@ -53,6 +53,19 @@ def test_checkpoint_reads_into_gaussian_map_with_baked_features(trained):
     assert len(gmap) != 1500  # densification ran and the features followed it
 
 
+def test_trained_run_opens_for_viewing_without_its_encoder(trained):
+    """eval_setup (ns-viewer, ns-export) builds the model before the checkpoint and without the
+    encoder: the field's width comes from the checkpoint."""
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    _, pipeline, _, _ = eval_setup(_config_path(trained), test_mode="inference")
+    model = pipeline.model
+    assert model.semantic_field is not None and model.feature_dim == 64 and model.encoder_name == "xfeat"
+    out = model.get_outputs_for_camera(pipeline.datamanager.train_dataset.cameras[0:1])
+    assert out["semantic_pca"].shape[-1] == 3
+    assert "encoder" not in pipeline.datamanager.__dict__  # never built
+
+
 def test_heldout_feature_cosine_beats_mean_feature_baseline(trained):
     model, dm = trained.pipeline.model, trained.pipeline.datamanager
     model.eval()

@@ -61,11 +61,11 @@ class SemanticDatamanager(FullImageDatamanager):
         if data is None or not Path(data).exists():
             raise SemanticSetupError(f"{data}: dataset path does not exist")
         super().__init__(config, *args, test_mode=test_mode, **kwargs)
+        self.train_dataset.metadata["semantic_encoder"] = config.encoder
         if test_mode == "val":  # training: fail on bad images or missing weights now, not at step 0
             _check_images(self.train_dataparser_outputs.image_filenames)
             # The pipeline hands this metadata to the model, which sizes its field from it.
             self.train_dataset.metadata["semantic_dim"] = self.encoder.dim
-            self.train_dataset.metadata["semantic_encoder"] = self.encoder.name
             self.train_features  # noqa: B018 - computed (or read from the cache) before step 0
 
     @cached_property

@@ -87,6 +87,8 @@ class SemanticSplatfactoModelConfig(SplatfactoModelConfig):
     """γ: weight of the squared feature error ‖I_f − Î_f‖²."""
     semantic_cos_weight: float = 0.5
     """β: weight of the (negated) cosine similarity between target and predicted features."""
+    semantic_every: int = 1
+    """Apply the semantic loss every this many steps (>1 trades field fitting for speed)."""
     semantic_moves_geometry: bool = False
     """Let the semantic loss's gradient reach the Gaussians through the back-projected depth."""
     hash_levels: int = 16
@@ -124,21 +126,23 @@ class SemanticSplatfactoModel(SplatfactoModel):
         meta = self.kwargs.get("metadata") or {}
         self.feature_dim = int(self.config.feature_dim or meta.get("semantic_dim") or 0)
         self.encoder_name = self.config.encoder or meta.get("semantic_encoder") or ""
-        if self.feature_dim <= 0 and self.config.semantic_field:
-            raise ValueError("semantic-splatfacto needs a feature width: set --pipeline.model.feature-dim or use "
-                             "the semantic datamanager, which takes it from its encoder")
         self.gauss_params[SEMANTIC_PARAM] = Parameter(
             torch.zeros(self.num_points, self.feature_dim, dtype=torch.float16), requires_grad=False
         )
         self.semantic_field: Optional[SemanticField] = None
         self._add_viewer_controls()
-        if self.config.semantic_field:
-            c = self.config
-            self.semantic_field = SemanticField(
-                self.scene_box.aabb, self.feature_dim, num_levels=c.hash_levels, min_res=c.hash_min_res,
-                max_res=c.hash_max_res, log2_hashmap_size=c.hash_log2_size,
-                features_per_level=c.hash_features_per_level, hidden_dim=c.mlp_hidden_dim, num_layers=c.mlp_layers,
-            )
+        # Viewing or exporting a run builds the model before its checkpoint, without the encoder:
+        # then the width comes from the checkpoint (load_state_dict).
+        if self.config.semantic_field and self.feature_dim > 0:
+            self._build_field(self.feature_dim)
+
+    def _build_field(self, dim: int) -> None:
+        c = self.config
+        self.semantic_field = SemanticField(
+            self.scene_box.aabb, dim, num_levels=c.hash_levels, min_res=c.hash_min_res,
+            max_res=c.hash_max_res, log2_hashmap_size=c.hash_log2_size,
+            features_per_level=c.hash_features_per_level, hidden_dim=c.mlp_hidden_dim, num_layers=c.mlp_layers,
+        ).to(self.means.device)
 
     # --- parameters and checkpoints -------------------------------------------------------------
 
@@ -148,6 +152,9 @@ class SemanticSplatfactoModel(SplatfactoModel):
         return self.gauss_params[SEMANTIC_PARAM]
 
     def get_param_groups(self) -> Dict[str, list]:
+        if self.config.semantic_field and self.semantic_field is None:
+            raise ValueError("semantic-splatfacto needs a feature width to train its field: use the semantic "
+                             "datamanager (it takes the width from its encoder) or set --pipeline.model.feature-dim")
         groups = super().get_param_groups()
         groups["semantic_features"] = [self.gauss_params[SEMANTIC_PARAM]]
         if self.semantic_field is not None:
@@ -173,6 +180,8 @@ class SemanticSplatfactoModel(SplatfactoModel):
         key = f"gauss_params.{SEMANTIC_PARAM}"
         if key in state_dict:
             self.feature_dim = state_dict[key].shape[1]
+            if self.config.semantic_field and self.semantic_field is None and self.feature_dim > 0:
+                self._build_field(self.feature_dim)
             self.gauss_params[SEMANTIC_PARAM] = Parameter(
                 torch.zeros(state_dict[key].shape, dtype=torch.float16, device=self.device), requires_grad=False)
         result = super().load_state_dict(state_dict, **kwargs)
@@ -368,7 +377,7 @@ class SemanticSplatfactoModel(SplatfactoModel):
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
-        if self.semantic_field is not None and self.training:
+        if self.semantic_field is not None and self.training and self.step % self.config.semantic_every == 0:
             samples = self._semantic_samples(outputs, batch, self.config.semantic_pixels)
             if samples is not None:
                 points, target = samples
