@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from siren_ns.images import psnr as psnr_of
 from siren_ns.bench.training import heldout_metrics, small_train_config, train
 
 FOX = Path(os.environ.get("SIREN_FOX_DATA", Path(__file__).resolve().parents[2] / "shared" / "data" / "fox"))
@@ -43,8 +44,17 @@ def test_fox_images8_heldout_psnr_and_feature_cosine(tmp_path):
     seconds = time.perf_counter() - t0
     m = heldout_metrics(trainer)
     psnr = torch.tensor(m["psnr_per_image"])
+    # Baselines: each held-out image predicted by the mean training colour, and every feature by
+    # the mean training feature.
+    dm = trainer.pipeline.datamanager
+    mean_rgb = torch.stack([d["image"].float().mean((0, 1)) for d in dm.cached_train]).mean(0) / 255
+    base_psnr = torch.tensor([psnr_of(mean_rgb.expand_as(d["image"]), d["image"].float() / 255) for d in dm.cached_eval])
+    feats = torch.cat([f.float().reshape(-1, f.shape[-1]) for f in dm.train_features])
+    mean_dir = torch.nn.functional.normalize(feats.mean(0), dim=0)
+    base_cos = torch.stack([(f.float().reshape(-1, f.shape[-1]) @ mean_dir).mean() for f in dm.eval_features]).mean()
     report = {"steps": STEPS, "train_seconds": seconds, "gaussians": trainer.pipeline.model.num_points,
               "heldout_psnr_mean": psnr.mean().item(), "heldout_psnr_std": psnr.std().item(),
-              "heldout_feature_cosine_mean": m["feature_cosine"], "n_eval": len(psnr)}
+              "heldout_feature_cosine_mean": m["feature_cosine"], "n_eval": len(psnr),
+              "baseline_psnr_mean_colour": base_psnr.mean().item(), "baseline_cosine_mean_feature": base_cos.item()}
     print(json.dumps(report, indent=2))
-    assert psnr.mean() > 15 and m["feature_cosine"] > 0.5
+    assert psnr.mean() > base_psnr.mean() + 2 and m["feature_cosine"] > base_cos + 0.01
