@@ -151,7 +151,7 @@ def test_lower_sh_degrees(ns, tmp_path, sh_degree):
     assert torch.equal(gmap.sh_rest, run.state["_model.gauss_params.features_rest"])
 
 
-@pytest.mark.parametrize("key", [SEMANTIC_KEY, "_model.gauss_params.semantic_features"])
+@pytest.mark.parametrize("key", [SEMANTIC_KEY])
 def test_semantic_features_and_encoder(ns, tmp_path, key):
     feats = torch.randn(32, 16).half()
 
@@ -390,3 +390,11 @@ def test_drop_invalid(ns, tmp_path):
     keep[[5, 7]] = False
     assert len(gmap) == 30
     assert torch.equal(gmap.means, run.state["_model.gauss_params.means"][keep])
+
+
+def test_degree_zero_colour_logits_become_sh(ns, tmp_path):
+    """splatfacto at sh_degree 0 stores rgb logits; the map holds SH dc (rgb = 0.5 + C0·dc)."""
+    run = make_run(ns, tmp_path, sh_degree=0)
+    gmap = read_nerfstudio_run(run.config)
+    rgb = torch.sigmoid(run.state["_model.gauss_params.features_dc"])
+    torch.testing.assert_close(gmap.sh_dc * 0.28209479177387814 + 0.5, rgb)

@@ -24,10 +24,10 @@ from siren_ns.io.ply import drop_or_refuse_invalid
 DEFAULT_MODEL_DIR = "nerfstudio_models"
 GAUSS_PREFIX = "_model.gauss_params."
 GAUSS_PARAMS = ("means", "scales", "quats", "features_dc", "features_rest", "opacities")
-SEMANTIC_KEY = "_model.semantic_features_baked"
-"""Pipeline state key of per-Gaussian semantic features [N, D] (our semantic-splatfacto writes it)."""
-SEMANTIC_KEYS = (GAUSS_PREFIX + "semantic_features", SEMANTIC_KEY)
+SEMANTIC_KEY = GAUSS_PREFIX + "semantic_features"
+"""Pipeline state key of the per-Gaussian semantic features [N, D] that semantic-splatfacto bakes."""
 DATAPARSER_TRANSFORMS = "dataparser_transforms.json"
+SH_C0 = 0.28209479177387814
 
 _STEP_RE = re.compile(r"step-(\d+)\.ckpt")
 _PY_TAG = "tag:yaml.org,2002:python/"
@@ -180,10 +180,8 @@ def _pipeline_tensors(ckpt_path: Path, pipeline: Mapping) -> dict:
         what = f"missing {[GAUSS_PREFIX + n for n in GAUSS_PARAMS if n not in have]}" if have else \
             f"no {GAUSS_PREFIX}* tensors"
         raise MapReadError(ckpt_path, f"not a Gaussian splatting checkpoint ({what})")
-    for key in SEMANTIC_KEYS:
-        if isinstance(state.get(key), torch.Tensor):
-            found["semantic"] = state[key]
-            break
+    if isinstance(state.get(SEMANTIC_KEY), torch.Tensor):
+        found["semantic"] = state[SEMANTIC_KEY]
     return found
 
 
@@ -261,6 +259,9 @@ def read_nerfstudio_run(config_path, drop_invalid: bool = False) -> GaussianMap:
         except (ValueError, UnicodeDecodeError) as e:
             raise MapReadError(transforms, f"not valid JSON ({e})") from None
 
+    if t["features_rest"].shape[1] == 0:
+        # splatfacto at SH degree 0 keeps colour logits (rgb = sigmoid(features_dc)), not SH.
+        t["features_dc"] = (torch.sigmoid(t["features_dc"]) - 0.5) / SH_C0
     semantic = t.get("semantic")
     gmap = GaussianMap(
         means=t["means"],
