@@ -29,7 +29,7 @@ class RenderOutput:
     width, height, n_cameras, tile_size, gaussian_ids (None: unpacked)."""
 
 
-def _sh_colors(means: Tensor, sh: Tensor, sh_degree: int, viewmats: Tensor, radii: Tensor) -> Tensor:
+def _sh_colors(means: Tensor, sh: Tensor, sh_degree: int, viewmats: Tensor) -> Tensor:
     """[C, N, 3] view-dependent colours, gsplat's convention (SH + 0.5, clamped at 0)."""
     campos = torch.linalg.inv(viewmats)[:, :3, 3]
     dirs = means[None] - campos[:, None]
@@ -37,7 +37,7 @@ def _sh_colors(means: Tensor, sh: Tensor, sh_degree: int, viewmats: Tensor, radi
     if means.is_cuda:
         from gsplat import spherical_harmonics
 
-        colors = spherical_harmonics(sh_degree, dirs, shs, masks=radii > 0)
+        colors = spherical_harmonics(sh_degree, dirs, shs)
     else:
         from gsplat.cuda._torch_impl import _spherical_harmonics
 
@@ -107,7 +107,7 @@ def rasterize(
     if sh_degree is None:
         colors = sh[None].expand(C, -1, -1)
     else:
-        colors = _sh_colors(means, sh, sh_degree, viewmats, radii)
+        colors = _sh_colors(means, sh, sh_degree, viewmats)
     absgrad_buf = None
     if absgrad and means2d.requires_grad:
         absgrad_buf = torch.zeros_like(means2d, requires_grad=False)
@@ -162,9 +162,7 @@ def _rasterize_gsplat(
         colors, deg = sh, sh_degree
     else:
         # Colours must be precomputed to ride along with extra channels.
-        with torch.no_grad():
-            radii, *_ = _project(means, quats, scales, viewmats, Ks, width, height, eps2d, near_plane, far_plane)
-        rgb = _sh_colors(means, sh, sh_degree, viewmats, radii) if sh_degree is not None else sh[None].expand(len(viewmats), -1, -1)
+        rgb = _sh_colors(means, sh, sh_degree, viewmats) if sh_degree is not None else sh[None].expand(len(viewmats), -1, -1)
         colors = torch.cat((rgb, features.to(means.dtype)[None].expand(len(viewmats), -1, -1)), -1)
         deg = None
     bg = None
