@@ -10,8 +10,8 @@ from torch import Tensor
 
 from siren_ns.gaussians import SH_REST_SIZES, GaussianMap
 from siren_ns.geometry.quaternions import rotmat_to_quat
+from siren_ns.geometry.sh_rotation import rgb_to_sh
 
-SH_C0 = 0.28209479177387814
 
 
 @dataclass
@@ -121,7 +121,7 @@ def make_scene(cfg: SceneConfig = SceneConfig()) -> GaussianMap:
         quats=rotmat_to_quat(R).float(),
         log_scales=log_scales.float(),
         opacity_logits=torch.full((n, 1), 3.0),
-        sh_dc=((rgb - 0.5) / SH_C0).float(),
+        sh_dc=rgb_to_sh(rgb).float(),
         sh_rest=(torch.randn(n, k, 3, generator=g, dtype=torch.float64) * cfg.view_dependence).float(),
         source=f"synthetic(seed={cfg.seed})",
     )

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 # Real-SH normalisation constants of the 3DGS basis (Sloan's ordering, as gsplat uses).
-_C0 = 0.28209479177387814
+SH_C0 = 0.28209479177387814
 _C1 = 0.4886025119029199
 _C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
 _C3 = (
@@ -38,7 +38,7 @@ def sh_basis(degree: int, dirs: Tensor) -> Tensor:
         raise ValueError(f"SH degree must be 0..3, got {degree}")
     d = torch.nn.functional.normalize(dirs, dim=-1)
     x, y, z = d.unbind(-1)
-    out = [torch.full_like(x, _C0)]
+    out = [torch.full_like(x, SH_C0)]
     if degree >= 1:
         out += [-_C1 * y, _C1 * z, -_C1 * x]
     if degree >= 2:
@@ -61,6 +61,16 @@ def sh_basis(degree: int, dirs: Tensor) -> Tensor:
             _C3[6] * x * (xx - 3 * yy),
         ]
     return torch.stack(out, dim=-1)
+
+
+def rgb_to_sh(rgb: Tensor) -> Tensor:
+    """Degree-0 SH coefficient of a view-independent colour (3DGS adds 0.5 after evaluation). [..., 3] -> [..., 3]"""
+    return (rgb - 0.5) / SH_C0
+
+
+def sh_to_rgb(dc: Tensor) -> Tensor:
+    """Inverse of `rgb_to_sh`. [..., 3] -> [..., 3]"""
+    return dc * SH_C0 + 0.5
 
 
 def _fibonacci_sphere(n: int) -> Tensor:

@@ -9,6 +9,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from siren_ns.geometry.quaternions import quat_to_rotmat
+
 
 @dataclass(frozen=True)
 class Sim3:
@@ -49,8 +51,6 @@ class Sim3:
     def random(generator: torch.Generator, scale_range=(0.2, 5.0), max_translation: float = 10.0) -> "Sim3":
         """A random transform: uniform rotation, log-uniform scale, uniform translation in a cube."""
         q = torch.randn(4, generator=generator, dtype=torch.float64)
-        from siren_ns.geometry.quaternions import quat_to_rotmat
-
         lo, hi = math.log(scale_range[0]), math.log(scale_range[1])
         s = math.exp(lo + (hi - lo) * torch.rand(1, generator=generator, dtype=torch.float64).item())
         t = (torch.rand(3, generator=generator, dtype=torch.float64) * 2 - 1) * max_translation

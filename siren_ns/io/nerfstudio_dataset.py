@@ -10,13 +10,12 @@ import numpy as np
 import torch
 
 from siren_ns.gaussians import GaussianMap
+from siren_ns.geometry.sh_rotation import sh_to_rgb
 from siren_ns.images import save_png
 from siren_ns.io.atomic import atomic_path, write_text_atomic
 from siren_ns.render import PinholeCameras, render_map
+from siren_ns.render.cameras import OPENCV_TO_OPENGL
 
-SH_C0 = 0.28209479177387814
-OPENCV_TO_OPENGL = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
-"""Right-multiplying a camera-to-world pose converts between OpenCV and OpenGL camera axes (its own inverse)."""
 
 
 def write_point_cloud_ply(path, points: torch.Tensor, rgb: torch.Tensor) -> None:
@@ -76,7 +75,7 @@ def write_rendered_dataset(
         g = torch.Generator().manual_seed(seed)
         idx = torch.randperm(len(gmap), generator=g)[: min(n_seed_points, len(gmap))]
         sub = gmap.select(idx)
-        write_point_cloud_ply(out_dir / "sparse_pc.ply", sub.means, sub.sh_dc * SH_C0 + 0.5)
+        write_point_cloud_ply(out_dir / "sparse_pc.ply", sub.means, sh_to_rgb(sub.sh_dc))
         meta["ply_file_path"] = "sparse_pc.ply"
     path = out_dir / "transforms.json"
     write_text_atomic(path, json.dumps(meta, indent=2))

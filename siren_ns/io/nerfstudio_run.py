@@ -18,6 +18,7 @@ import torch
 import yaml
 
 from siren_ns.gaussians import GaussianMap, sh_degree_of
+from siren_ns.geometry.sh_rotation import rgb_to_sh
 from siren_ns.io.errors import MapReadError
 from siren_ns.io.ply import drop_or_refuse_invalid
 
@@ -27,7 +28,6 @@ GAUSS_PARAMS = ("means", "scales", "quats", "features_dc", "features_rest", "opa
 SEMANTIC_KEY = GAUSS_PREFIX + "semantic_features"
 """Pipeline state key of the per-Gaussian semantic features [N, D] that semantic-splatfacto bakes."""
 DATAPARSER_TRANSFORMS = "dataparser_transforms.json"
-SH_C0 = 0.28209479177387814
 
 _STEP_RE = re.compile(r"step-(\d+)\.ckpt")
 _PY_TAG = "tag:yaml.org,2002:python/"
@@ -261,7 +261,7 @@ def read_nerfstudio_run(config_path, drop_invalid: bool = False) -> GaussianMap:
 
     if t["features_rest"].shape[1] == 0:
         # splatfacto at SH degree 0 keeps colour logits (rgb = sigmoid(features_dc)), not SH.
-        t["features_dc"] = (torch.sigmoid(t["features_dc"]) - 0.5) / SH_C0
+        t["features_dc"] = rgb_to_sh(torch.sigmoid(t["features_dc"]))
     semantic = t.get("semantic")
     gmap = GaussianMap(
         means=t["means"],

@@ -17,10 +17,10 @@ import numpy as np
 import torch
 
 from siren_ns.gaussians import GaussianMap, sh_degree_of
+from siren_ns.geometry.sh_rotation import rgb_to_sh
 from siren_ns.io.atomic import atomic_path
 from siren_ns.io.errors import MapReadError
 
-SH_C0 = 0.28209479177387814
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -119,7 +119,7 @@ def read_ply(path, drop_invalid: bool = False) -> GaussianMap:
         rgb = _stack(cols, ["red", "green", "blue"], path)
         if np.issubdtype(np.asarray(cols["red"]).dtype, np.integer):
             rgb = rgb / 255.0
-        dc = (rgb - 0.5) / SH_C0
+        dc = rgb_to_sh(rgb)
     else:
         raise MapReadError(path, "no colour properties (f_dc_* or red/green/blue)")
     rest_names = _numbered(cols, "f_rest_")

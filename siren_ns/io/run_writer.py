@@ -53,15 +53,14 @@ def _run_config(gmap: GaussianMap, output_dir: Path, experiment: str, timestamp:
     return cfg
 
 
-def _checkpoint_state(cfg, gmap: GaussianMap, n_images: int) -> dict:
+def _checkpoint_state(cfg, gmap: GaussianMap, n_images: int, box: tuple) -> dict:
     from nerfstudio.data.scene_box import SceneBox
     from torch.nn import Parameter
 
     from siren_ns.method.model import SEMANTIC_PARAM
 
-    lo, hi = gmap.robust_box()
     model = cfg.pipeline.model.setup(
-        scene_box=SceneBox(aabb=torch.stack((lo, hi)).float()), num_train_data=n_images,
+        scene_box=SceneBox(aabb=torch.stack(box).float()), num_train_data=n_images,
         metadata={}, device="cpu", grad_scaler=None, seed_points=None,
     )
     k = SH_REST_SIZES[cfg.pipeline.model.sh_degree]
@@ -95,15 +94,15 @@ def write_nerfstudio_run(
     if run_dir.exists():
         raise FileExistsError(f"{run_dir} already exists")
     staging = run_dir.with_name(f".{timestamp}.tmp-{os.getpid()}")
+    box = gmap.robust_box()
     if cameras is None:
-        lo, hi = gmap.robust_box()
-        cameras = cameras_around(lo, hi, n_views, width, height)
+        cameras = cameras_around(*box, n_views, width, height)
     try:
         write_rendered_dataset(gmap, cameras, staging / "dataset", background=torch.zeros(3))
         cfg = _run_config(gmap, output_dir, experiment, timestamp, run_dir / "dataset", len(cameras))
         ckpt_dir = staging / cfg.relative_model_dir
         ckpt_dir.mkdir(parents=True)
-        state = {"step": step, "pipeline": _checkpoint_state(cfg, gmap, len(cameras)),
+        state = {"step": step, "pipeline": _checkpoint_state(cfg, gmap, len(cameras), box),
                  "optimizers": {}, "schedulers": {}, "scalers": {}}
         torch.save(state, ckpt_dir / f"step-{step:09d}.ckpt")
         (staging / "config.yml").write_text(yaml.dump(cfg), encoding="utf8")

@@ -30,6 +30,7 @@ from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoMode
 
 from siren_ns.method.field import SemanticField
 from siren_ns.render import rasterize
+from siren_ns.render.cameras import OPENCV_TO_OPENGL
 
 SEMANTIC_PARAM = "semantic_features"
 """Name of the baked per-Gaussian features in `gauss_params` (checkpoint key `_model.gauss_params.semantic_features`)."""
@@ -48,8 +49,7 @@ def viewmats_from_nerfstudio(c2w_gl: Tensor) -> Tensor:
     """
     c2w = torch.eye(4, dtype=c2w_gl.dtype, device=c2w_gl.device).repeat(c2w_gl.shape[0], 1, 1)
     c2w[:, :3, :4] = c2w_gl[:, :3, :4]
-    c2w[:, :3, 1:3] *= -1
-    return torch.linalg.inv(c2w)
+    return torch.linalg.inv(c2w @ OPENCV_TO_OPENGL.to(c2w))
 
 
 @contextlib.contextmanager
@@ -365,11 +365,9 @@ class SemanticSplatfactoModel(SplatfactoModel):
         u = (pick % W).to(alpha.dtype) + 0.5
         v = torch.div(pick, W, rounding_mode="floor").to(alpha.dtype) + 0.5
         z = outputs["expected_depth"].reshape(-1)[pick]
-        if not self.config.semantic_moves_geometry:
-            z = z.detach()
         K, c2w = outputs["K"], outputs["c2w_opencv"]
         if not self.config.semantic_moves_geometry:
-            c2w = c2w.detach()
+            z, c2w = z.detach(), c2w.detach()
         x_cam = torch.stack(((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)), -1) * z[:, None]
         points = x_cam @ c2w[:3, :3].T + c2w[:3, 3]
         targets = sample_features(fmap.to(self.device), torch.stack((u, v), -1), (W, H))
@@ -399,11 +397,6 @@ class SemanticSplatfactoModel(SplatfactoModel):
         points, target = samples
         pred = self.semantic_field.query_chunked(points)
         return torch.nn.functional.cosine_similarity(pred, target, dim=-1).mean().item()
-
-    def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
-        metrics = super().get_metrics_dict(outputs, batch)
-        metrics["gaussian_count"] = self.num_points
-        return metrics
 
     def get_image_metrics_and_images(self, outputs, batch) -> Tuple[Dict[str, float], Dict[str, Tensor]]:
         gt = self.composite_with_background(self.get_gt_img(batch["image"]), outputs["background"])

@@ -8,6 +8,10 @@ import torch
 from torch import Tensor
 
 
+OPENCV_TO_OPENGL = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
+"""Right-multiplying a camera-to-world pose converts between OpenCV and OpenGL camera axes (its own inverse)."""
+
+
 @dataclass
 class PinholeCameras:
     """A batch of C pinhole cameras sharing one image size."""
