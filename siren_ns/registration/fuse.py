@@ -1,0 +1,46 @@
+"""Fusion: the source map moved into the target frame (SH rotated) and concatenated with the target."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from siren_ns.gaussians import GaussianMap
+from siren_ns.geometry.sim3 import Sim3
+
+
+@dataclass
+class FuseConfig:
+    """How the registered maps are merged."""
+
+    dedupe_radius: float = 0.0
+    """Drop source Gaussians whose centre lies within this distance (fraction of the target's robust extent)
+    of a target Gaussian's: the overlap is then drawn by the target alone. 0 keeps both maps whole."""
+
+
+def fuse(target: GaussianMap, source: GaussianMap, T_target_source: Sim3, cfg: FuseConfig) -> tuple[GaussianMap, int]:
+    """-> (fused map in the target frame, number of source Gaussians dropped as duplicates)"""
+    moved = source.transformed(T_target_source)
+    dropped = 0
+    if cfg.dedupe_radius > 0:
+        from scipy.spatial import cKDTree
+
+        r = cfg.dedupe_radius * target.robust_extent()
+        d, _ = cKDTree(target.means.double().cpu().numpy()).query(moved.means.double().cpu().numpy(), k=1,
+                                                                  distance_upper_bound=r)
+        keep = torch.from_numpy(d >= r)
+        dropped = int((~keep).sum())
+        moved = moved.select(keep)
+    if (target.features is None) != (moved.features is None) or (
+            target.features is not None and target.features.shape[1] != moved.features.shape[1]):
+        target, moved = _without_features(target), _without_features(moved)
+    fused = GaussianMap.concat([target, moved])
+    fused.extra = {"fused_from": [target.source, source.source]}
+    return fused, dropped
+
+
+def _without_features(m: GaussianMap) -> GaussianMap:
+    from dataclasses import replace
+
+    return replace(m, features=None, encoder=None)

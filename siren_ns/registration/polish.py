@@ -1,0 +1,80 @@
+"""Geometric polish: robust scaled ICP on the Gaussian centres of the overlap, started from the coarse result.
+
+Coarse semantic matches are part-accurate; ICP makes the alignment point-accurate where the maps overlap.
+It is kept only if it does not make the alignment worse (`overlap_score`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from siren_ns.geometry.sim3 import Sim3
+from siren_ns.registration.closed_form import solve_sim3
+
+
+@dataclass
+class PolishConfig:
+    """Robust scaled ICP; distances are fractions of the target map's robust extent."""
+
+    enabled: bool = True
+    """Run the polish after the coarse solve."""
+    iterations: int = 30
+    """ICP iterations."""
+    start_distance: float = 0.05
+    """Pairs farther apart than this are ignored in the first iteration..."""
+    end_distance: float = 0.01
+    """...shrinking geometrically to this by half-way, then kept."""
+    use_features: bool = True
+    """Weight each closest-point pair by the cosine of its two features (when both maps have features)."""
+
+
+@dataclass
+class PolishResult:
+    T_target_source: Sim3
+    accepted: bool
+    """Whether the polished transform replaced the coarse one."""
+    score_before: float
+    score_after: float
+    """`overlap_score` of the coarse and the polished transform."""
+
+
+def overlap_score(tree, source_points: Tensor, T: Sim3, distance: float) -> float:
+    """Fraction of source points that land within `distance` of a target point under T."""
+    d, _ = tree.query(T.apply(source_points).numpy(), k=1, distance_upper_bound=distance)
+    return float((d < distance).mean())
+
+
+def polish_icp(source_points: Tensor, target_points: Tensor, T_init: Sim3, target_extent: float, cfg: PolishConfig,
+               source_features: Tensor | None = None, target_features: Tensor | None = None) -> PolishResult:
+    """source_points: [N, 3], target_points: [M, 3] (float64); features: [N, D], [M, D] unit, or None."""
+    from scipy.spatial import cKDTree
+
+    src, tgt = source_points.double(), target_points.double()
+    tree = cKDTree(tgt.numpy())
+    end = cfg.end_distance * target_extent
+    T = T_init
+    half = max(cfg.iterations // 2, 1)
+    for k in range(cfg.iterations):
+        tau = target_extent * cfg.start_distance * (cfg.end_distance / cfg.start_distance) ** min(k / half, 1.0)
+        x = T.apply(src)
+        d, j = tree.query(x.numpy(), k=1, distance_upper_bound=tau)
+        ok = torch.from_numpy(d < tau)
+        if ok.sum() < 10:
+            break
+        d_ok, j_ok = torch.from_numpy(d)[ok], torch.from_numpy(j)[ok]
+        w = (1 - (d_ok / tau) ** 2) ** 2  # Tukey's biweight
+        if cfg.use_features and source_features is not None and target_features is not None:
+            w = w * (source_features[ok] * target_features[j_ok]).sum(-1).double().clamp_min(0)
+        s, R, t = solve_sim3(x[ok][None], tgt[j_ok][None], w[None])
+        step = Sim3(float(s[0]), R[0], t[0])
+        T = step @ T
+        if abs(step.s - 1) < 1e-7 and (step.R - torch.eye(3, dtype=torch.float64)).abs().max() < 1e-7 and \
+                step.t.norm() < 1e-6 * target_extent:
+            break
+    before = overlap_score(tree, src, T_init, end)
+    after = overlap_score(tree, src, T, end)
+    accepted = after >= before
+    return PolishResult(T if accepted else T_init, accepted, before, after)

@@ -1,0 +1,163 @@
+"""SIREN-R: the closed-form Sim(3) inside RANSAC, hypotheses solved in batches.
+
+Scoring counts the *spatial coverage* of a hypothesis' inliers (occupied target voxels), not the inlier pairs:
+a repeated object yields a consistent wrong transform supported by many pairs, but all in one place, while
+the true transform is supported across the whole overlap.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+import torch
+from torch import Tensor
+
+from siren_ns.geometry.sim3 import Sim3
+from siren_ns.registration.closed_form import solve_sim3
+
+
+@dataclass
+class RansacConfig:
+    """Hypothesise-and-verify settings; distances are fractions of the target map's robust extent."""
+
+    max_hypotheses: int = 20_000
+    """Minimal-set hypotheses solved and scored, at most."""
+    min_hypotheses: int = 2048
+    """...and at least (the adaptive stop below never ends sooner)."""
+    confidence: float = 0.999
+    """Stop once an all-inlier minimal set would have been drawn with this probability, given the best
+    hypothesis' inlier fraction."""
+    batch_size: int = 512
+    """Hypotheses solved and scored together."""
+    inlier_threshold: float = 0.03
+    """A pair is an inlier when ‖s R p + t − q‖ is below this (fraction of the target's robust extent).
+    Semantic matches are part-accurate, not point-accurate: keep it above the size of an object part."""
+    coverage_voxel: float = 0.03
+    """Voxel size (fraction of the target's extent) in which inliers' target points are counted once."""
+    edge_ratio_tolerance: float = 0.15
+    """A sampled triplet is kept only if its three edge-length ratios (target/source) agree within this."""
+    min_edge: float = 0.05
+    """A sampled triplet's edges must be longer than this (fraction of each map's extent): no degenerate sets."""
+    max_score_pairs: int = 20_000
+    """Hypotheses are scored on at most this many pairs (a fixed random subset); refits use all of them."""
+    refit_top: int = 8
+    """The best hypotheses refitted on their inliers before the winner is chosen (local optimisation)."""
+    refit_iterations: int = 3
+    """Refit rounds: solve on the inliers, recount them."""
+
+
+@dataclass
+class RansacResult:
+    T_target_source: Sim3
+    inliers: Tensor
+    """[E] bool over all pairs given."""
+    coverage: int
+    """Occupied target voxels among the inliers."""
+    coverage_fraction: float
+    """`coverage` over the voxels occupied by all matched target points."""
+    hypotheses: int
+    """Minimal sets solved."""
+
+
+def _voxel_ids(q: Tensor, voxel: float) -> Tensor:
+    cells = torch.floor(q / voxel).long()
+    return torch.unique(cells, dim=0, return_inverse=True)[1]
+
+
+def _coverage(inl: Tensor, vid: Tensor, n_vox: int) -> Tensor:
+    """inl: [B, E] bool, vid: [E] voxel ids -> [B] number of distinct voxels holding an inlier."""
+    occ = torch.zeros(inl.shape[0], n_vox).scatter_reduce_(1, vid.expand(inl.shape[0], -1), inl.float(), "amax")
+    return occ.sum(1)
+
+
+def support(T: Sim3, p: Tensor, q: Tensor, threshold: float, voxel: float) -> tuple[Tensor, int, float]:
+    """How well pairs agree with T: inlier mask [E], target voxels their inliers occupy, and that count over
+    the voxels all matched target points occupy. p, q: [E, 3]"""
+    inl = (T.apply(p.double()) - q.double()).norm(dim=-1) < threshold
+    vid = _voxel_ids(q.double(), voxel)
+    n_vox = int(vid.max()) + 1
+    cov = int(_coverage(inl[None], vid, n_vox)[0])
+    return inl, cov, cov / n_vox
+
+
+def _residuals(s: Tensor, R: Tensor, t: Tensor, p: Tensor, q: Tensor) -> Tensor:
+    """s [B], R [B, 3, 3], t [B, 3]; p, q [E, 3] -> [B, E]"""
+    return (s[:, None, None] * torch.einsum("bij,ej->bei", R, p) + t[:, None] - q).norm(dim=-1)
+
+
+def _sample_triplets(p: Tensor, q: Tensor, w: Tensor, n: int, cfg: RansacConfig, ext_s: float, ext_t: float,
+                     g: torch.Generator) -> Tensor:
+    """[K, 3] pair indices of triplets that pass the edge-ratio and spread checks (K <= n)."""
+    idx = torch.multinomial(w.clamp_min(1e-6), 3 * n, replacement=True, generator=g).view(n, 3)
+    P, Q = p[idx], q[idx]
+    pairs = ((0, 1), (1, 2), (0, 2))
+    lp = torch.stack([(P[:, a] - P[:, b]).norm(dim=-1) for a, b in pairs], -1)
+    lq = torch.stack([(Q[:, a] - Q[:, b]).norm(dim=-1) for a, b in pairs], -1)
+    ok = (lp.amin(-1) > cfg.min_edge * ext_s) & (lq.amin(-1) > cfg.min_edge * ext_t)
+    ratio = lq / lp.clamp_min(1e-12)
+    ok &= ratio.amax(-1) <= (1 + cfg.edge_ratio_tolerance) * ratio.amin(-1)
+    area = torch.linalg.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0], dim=-1).norm(dim=-1)
+    ok &= area > 0.1 * lp.amax(-1).pow(2)  # not collinear
+    return idx[ok]
+
+
+def _refit(s, R, t, p, q, w, thr, iterations):
+    inl = None
+    for _ in range(iterations):
+        inl = _residuals(s[None], R[None], t[None], p, q)[0] < thr
+        if inl.sum() < 3:
+            break
+        s, R, t = (x[0] for x in solve_sim3(p[inl][None], q[inl][None], w[inl][None]))
+    inl = _residuals(s[None], R[None], t[None], p, q)[0] < thr
+    return s, R, t, inl
+
+
+def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_extent: float, cfg: RansacConfig,
+                generator: torch.Generator) -> RansacResult:
+    """p, q: [E, 3] matched source and target points, w: [E] weights -> the best-covered Sim(3)."""
+    E = len(p)
+    if E < 3:
+        raise ValueError(f"RANSAC needs at least 3 correspondences, got {E}")
+    # Centred, the coordinates are small enough for float32 scoring however far from its origin a map lies.
+    c_p, c_q = p.double().mean(0), q.double().mean(0)
+    p64, q64, w64 = p.double() - c_p, q.double() - c_q, w.double()
+    p, q, w = p64.float(), q64.float(), w64.float()
+    thr = cfg.inlier_threshold * target_extent
+    score_idx = torch.randperm(E, generator=generator)[:cfg.max_score_pairs]
+    ps, qs = p[score_idx], q[score_idx]
+    vid_all = _voxel_ids(q, cfg.coverage_voxel * target_extent)
+    vid = torch.unique(vid_all[score_idx], return_inverse=True)[1]
+    n_vox = int(vid.max()) + 1
+    best = []  # (coverage, inlier fraction, s, R, t)
+    solved, attempts, needed = 0, 0, cfg.max_hypotheses
+    while solved < min(needed, cfg.max_hypotheses) and attempts < 50:
+        attempts += 1
+        tri = _sample_triplets(p, q, w, 8 * cfg.batch_size, cfg, source_extent, target_extent, generator)
+        tri = tri[: min(cfg.batch_size, cfg.max_hypotheses - solved)]
+        if len(tri) == 0:
+            continue
+        s, R, t = solve_sim3(p[tri], q[tri], w[tri])
+        solved += len(tri)
+        inl = _residuals(s, R, t, ps, qs) < thr
+        cov = _coverage(inl, vid, n_vox)
+        frac = inl.float().mean(1)
+        top = torch.topk(cov, min(cfg.refit_top, len(cov))).indices
+        best.extend((float(cov[k]), float(frac[k]), s[k], R[k], t[k]) for k in top)
+        best = sorted(best, key=lambda x: -x[0])[: cfg.refit_top]
+        eps = max(b[1] for b in best)
+        if eps > 0:
+            needed = max(cfg.min_hypotheses,
+                         int(math.log(1 - cfg.confidence) / math.log(max(1 - eps**3, 1e-12))) + 1)
+    if not best:
+        raise ValueError("RANSAC found no non-degenerate minimal set among the correspondences")
+    n_vox_all = int(vid_all.max()) + 1
+    results = []
+    for _, _, s, R, t in best:  # refits in float64: the result is as exact as the data
+        s, R, t, inl = _refit(s.double(), R.double(), t.double(), p64, q64, w64, thr, cfg.refit_iterations)
+        results.append((int(_coverage(inl[None], vid_all, n_vox_all)[0]), float(w[inl].sum()), s, R, t, inl))
+    cov, _, s, R, t, inl = max(results, key=lambda r: (r[0], r[1]))
+    # back from centred coordinates: q = s R (p - c_p) + t + c_q
+    T = Sim3(float(s), R, t + c_q - float(s) * R @ c_p)
+    return RansacResult(T, inl, cov, cov / n_vox_all, solved)

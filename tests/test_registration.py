@@ -1,0 +1,219 @@
+"""Coarse registration: closed form, RANSAC, similarity search, matching, the pipeline on generated pairs."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import minimize
+from scipy.spatial.transform import Rotation
+
+from siren_ns.bench.pairs import SUITES, make_registration_pair
+from siren_ns.geometry.metrics import rotation_error_deg, scale_error_pct, translation_error_pct
+from siren_ns.geometry.sim3 import Sim3
+from siren_ns.registration.closed_form import SIGNED_PERMUTATIONS, resolve_axis_labels, solve_sim3
+from siren_ns.registration.fuse import FuseConfig, fuse
+from siren_ns.registration.match import MatchConfig, match
+from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair
+from siren_ns.registration.ransac import RansacConfig, ransac_sim3
+from siren_ns.registration.similarity import mutual_top_k
+
+
+def _objective(s, R, t, p, q, w, Hp=None, Hq=None, lam=0.0):
+    r = s * p @ R.T + t - q
+    f = 0.5 * (w * (r**2).sum(-1)).sum()
+    if lam:
+        f += 0.5 * lam * (w * ((s * R @ Hp - Hq) ** 2).sum((-2, -1))).sum()
+    return f
+
+
+def _numerical_minimum(p, q, w, Hp=None, Hq=None, lam=0.0, seed=0):
+    """Generic optimiser over (log s, rotation vector, t), best of several starts: the reference."""
+    P, Q, W = p.numpy(), q.numpy(), w.numpy()
+    A, B = (None, None) if Hp is None else (Hp.numpy(), Hq.numpy())
+
+    def f(x):
+        s, R, t = np.exp(x[0]), Rotation.from_rotvec(x[1:4]).as_matrix(), x[4:]
+        r = s * P @ R.T + t - Q
+        v = 0.5 * (W * (r**2).sum(-1)).sum()
+        if lam:
+            v += 0.5 * lam * (W * ((s * np.einsum("ij,njk->nik", R, A) - B) ** 2).sum((-2, -1))).sum()
+        return v
+
+    rng = np.random.default_rng(seed)
+    best = None
+    for _ in range(12):
+        x0 = np.concatenate(([0.0], Rotation.random(random_state=rng).as_rotvec(), np.zeros(3)))
+        r = minimize(f, x0, method="BFGS", options={"gtol": 1e-12, "maxiter": 5000})
+        if best is None or r.fun < best.fun:
+            best = r
+    return best.fun
+
+
+@pytest.mark.parametrize("lam", [0.0, 1.0])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_closed_form_is_the_minimum_of_the_objective(lam, seed):
+    g = torch.Generator().manual_seed(seed)
+    n = 40
+    T = Sim3.random(g, scale_range=(0.5, 2.0), max_translation=3.0)
+    p = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    q = T.apply(p) + 0.3 * torch.randn(n, 3, generator=g, dtype=torch.float64)
+    w = torch.rand(n, generator=g, dtype=torch.float64) * 2 - 0.3  # some negative: clamped to 0
+    Hp = Hq = None
+    if lam:
+        Hp = 0.3 * torch.randn(n, 3, 3, generator=g, dtype=torch.float64)
+        Hq = T.s * T.R @ Hp + 0.05 * torch.randn(n, 3, 3, generator=g, dtype=torch.float64)
+    s, R, t = solve_sim3(p[None], q[None], w[None], None if Hp is None else Hp[None],
+                         None if Hq is None else Hq[None], lam)
+    wc = w.clamp_min(0)
+    ours = _objective(s[0], R[0], t[0], p, q, wc, Hp, Hq, lam).item()
+    ref = _numerical_minimum(p, q, wc, Hp, Hq, lam, seed)
+    assert ours <= ref + 1e-7 * max(1.0, abs(ref))
+    assert ours >= ref - 1e-6 * max(1.0, abs(ref))  # and the reference is not beaten by much either
+    assert torch.det(R[0]) == pytest.approx(1.0)
+
+
+def test_closed_form_exact_on_noise_free_pairs_any_frame():
+    g = torch.Generator().manual_seed(3)
+    for scale in [0.1, 0.7, 3.0, 10.0]:
+        T = Sim3.random(g, scale_range=(scale, scale), max_translation=1e4)
+        p = torch.randn(30, 3, generator=g, dtype=torch.float64) * 5 + 2e3  # far from its origin too
+        s, R, t = solve_sim3(p[None], T.apply(p)[None])
+        est = Sim3(float(s[0]), R[0], t[0])
+        assert rotation_error_deg(est.R, T.R) < 1e-5  # arccos resolves ~1e-6 degrees near 0
+        assert scale_error_pct(est, T) < 1e-8
+        assert (est.apply(p) - T.apply(p)).norm(dim=-1).max() < 1e-6 * T.s * 1e3
+
+
+def test_closed_form_fixes_reflections():
+    g = torch.Generator().manual_seed(4)
+    p = torch.randn(20, 3, generator=g, dtype=torch.float64)
+    q = p * torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)  # a mirror image: best proper rotation
+    _, R, _ = solve_sim3(p[None], q[None])
+    assert torch.det(R[0]).item() == pytest.approx(1.0)
+
+
+def test_axis_labels_resolved_against_the_rotation():
+    g = torch.Generator().manual_seed(5)
+    T = Sim3.random(g)
+    Hq = torch.linalg.qr(torch.randn(50, 3, 3, generator=g, dtype=torch.float64))[0]
+    Hq = Hq * torch.det(Hq)[:, None, None].sign() * torch.tensor([0.5, 0.2, 0.05], dtype=torch.float64)
+    Hp_true = T.R.T @ Hq  # so that R Hp = Hq
+    G = SIGNED_PERMUTATIONS[torch.randint(0, 24, (50,), generator=g)]
+    Hp = Hp_true @ G  # the same covariances, labelled differently
+    assert torch.allclose(Hp @ Hp.transpose(-1, -2), Hp_true @ Hp_true.transpose(-1, -2))
+    fixed = resolve_axis_labels(Hp[None], Hq[None], T.R[None])[0]
+    assert torch.allclose(fixed, Hp_true, atol=1e-12)
+
+
+def test_ransac_recovers_with_90_percent_outliers_and_a_structured_decoy():
+    g = torch.Generator().manual_seed(6)
+    n = 4000
+    T_true = Sim3.random(g, scale_range=(0.2, 5.0), max_translation=50.0)
+    T_decoy = Sim3.random(g, scale_range=(0.2, 5.0), max_translation=50.0)
+    p = torch.rand(n, 3, generator=g, dtype=torch.float64) * torch.tensor([4.0, 4.0, 1.0], dtype=torch.float64)
+    q = T_true.apply(p)
+    n_true, n_decoy = n // 10, 3 * n // 10
+    kind = torch.randperm(n, generator=g)
+    decoy = kind[n_true:n_true + n_decoy]
+    outlier = kind[n_true + n_decoy:]
+    # the decoy: like a repeated object, a consistent wrong transform supported in one place
+    p[decoy] = torch.tensor([1.0, 1.0, 0.5], dtype=torch.float64) + 0.3 * torch.rand(n_decoy, 3, generator=g, dtype=torch.float64)
+    q[decoy] = T_decoy.apply(p[decoy])
+    q[outlier] = q[torch.randint(0, n, (len(outlier),), generator=g)] + 0.01 * torch.randn(len(outlier), 3, generator=g, dtype=torch.float64)
+    ext_t = (q[kind[:n_true]].amax(0) - q[kind[:n_true]].amin(0)).norm().item()
+    ext_s = (p.amax(0) - p.amin(0)).norm().item()
+    res = ransac_sim3(p, q, torch.ones(n, dtype=torch.float64), ext_s, ext_t, RansacConfig(inlier_threshold=0.01), g)
+    assert rotation_error_deg(res.T_target_source.R, T_true.R) < 1e-4
+    assert scale_error_pct(res.T_target_source, T_true) < 1e-4
+    inl = res.inliers
+    assert inl[kind[:n_true]].all() and not inl[decoy].any()
+    # the same run scored by inlier count would have chosen the decoy: the test is not trivial
+    count_true = ((T_true.apply(p) - q).norm(dim=-1) < 0.01 * ext_t).sum()
+    count_decoy = ((T_decoy.apply(p) - q).norm(dim=-1) < 0.01 * ext_t).sum()
+    assert count_decoy > 2 * count_true
+
+
+def test_ransac_is_reproducible():
+    g = torch.Generator().manual_seed(7)
+    T = Sim3.random(g)
+    p = torch.randn(500, 3, generator=g, dtype=torch.float64)
+    q = T.apply(p)
+    q[250:] = torch.randn(250, 3, generator=g, dtype=torch.float64)
+    runs = [ransac_sim3(p, q, torch.ones(500), 3.0, 3.0, RansacConfig(), torch.Generator().manual_seed(1)) for _ in range(2)]
+    assert torch.equal(runs[0].T_target_source.R, runs[1].T_target_source.R)
+
+
+def test_mutual_top_k_equals_brute_force():
+    g = torch.Generator().manual_seed(8)
+    a = torch.nn.functional.normalize(torch.randn(3000, 32, generator=g), dim=-1)
+    b = torch.nn.functional.normalize(torch.randn(2500, 32, generator=g), dim=-1)
+    ab, ba = mutual_top_k(a, b, 5, chunk=700)
+    S = a @ b.T
+    assert torch.equal(ab.idx, S.topk(5, 1).indices)
+    v, j = S.T.topk(5, 1)
+    assert torch.allclose(ba.sims, v) and torch.equal(ba.idx, j)
+
+
+def test_match_pairs_are_unique_within_distance_and_weighted():
+    g = torch.Generator().manual_seed(9)
+    a = torch.nn.functional.normalize(torch.randn(400, 16, generator=g), dim=-1)
+    b = torch.cat((a + 0.01 * torch.randn(400, 16, generator=g), torch.randn(100, 16, generator=g)))
+    b = torch.nn.functional.normalize(b, dim=-1)
+    ab, ba = mutual_top_k(a, b, 8)
+    sel_s, sel_t = torch.ones(400, dtype=torch.bool), torch.ones(500, dtype=torch.bool)
+    sel_t[:50] = False
+    m = match(ab, ba, sel_s, sel_t, MatchConfig(per_source=3, max_distance=0.05), g)
+    key = m.source * 500 + m.target
+    assert len(torch.unique(key)) == len(key)
+    assert not torch.isin(m.target, torch.arange(50)).any()
+    assert (m.weight >= 0).all()
+    assert torch.allclose(m.weight, (a[m.source] * b[m.target]).sum(-1).clamp_min(0), atol=1e-5)
+    own = m.source[m.target == m.source]
+    assert len(own) >= 0.8 * 350  # each selected source Gaussian finds its twin
+
+
+def _small(suite, seed, **kw):
+    cfg = SUITES[suite](seed)
+    cfg = dataclasses.replace(cfg, scene=dataclasses.replace(cfg.scene, n_gaussians=16_000), **kw)
+    return make_registration_pair(cfg)
+
+
+def _errors(res, pair):
+    T, G = res.T_target_source, pair.T_target_source
+    pts = pair.source.means[pair.source_in_overlap].double()
+    return rotation_error_deg(T.R, G.R), translation_error_pct(T, G, pts, pair.target.robust_extent()), scale_error_pct(T, G)
+
+
+@pytest.mark.parametrize("suite,seed", [("easy", 0), ("hard", 1)])
+def test_siren_r_registers_generated_pairs(suite, seed):
+    pair = _small(suite, seed)
+    res = register_pair(pair.source, pair.target, CoarseConfig())
+    re, te, se = _errors(res, pair)
+    assert res.trusted, res.reason
+    assert re < 1.0 and te < 1.0 and se < 2.0, (re, te, se)
+
+
+def test_disjoint_maps_are_not_trusted():
+    pair = _small("easy", 0, overlap=0.0)
+    res = register_pair(pair.source, pair.target, CoarseConfig())
+    assert not res.trusted
+    assert "overlap" in res.reason or "local" in res.reason
+
+
+def test_maps_without_features_are_refused():
+    pair = _small("easy", 0)
+    with pytest.raises(RegistrationError, match="no per-Gaussian features"):
+        register_pair(dataclasses.replace(pair.source, features=None), pair.target, CoarseConfig())
+
+
+def test_fuse_moves_the_source_and_keeps_features():
+    pair = _small("easy", 2)
+    fused, dropped = fuse(pair.target, pair.source, pair.T_target_source, FuseConfig())
+    assert dropped == 0 and len(fused) == len(pair.source) + len(pair.target)
+    assert torch.allclose(fused.means[len(pair.target):].double(), pair.T_target_source.apply(pair.source.means.double()),
+                          atol=1e-3 * pair.target.robust_extent())
+    assert fused.features is not None and fused.features.shape[0] == len(fused)
+    deduped, dropped = fuse(pair.target, pair.source, pair.T_target_source, FuseConfig(dedupe_radius=0.01))
+    assert 0 < dropped < len(pair.source) and len(deduped) == len(fused) - dropped
