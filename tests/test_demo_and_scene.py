@@ -2,27 +2,27 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import torch
 
 from siren_ns.bench.synthetic import SceneConfig, make_scene
-from siren_ns.demo import DemoConfig, main
-from siren_ns.geometry import Sim3
-from siren_ns.io.ply import read_ply
+from siren_ns.cli.register import RegisterConfig
+from siren_ns.demo import DemoConfig, demo_pair, main
 from siren_ns.render.cameras import look_at
 
 
-def test_demo_writes_matching_renders_and_maps(tmp_path):
-    cfg = DemoConfig(output_dir=tmp_path / "out", scene=SceneConfig(n_gaussians=3000), width=64, height=48, n_views=2)
-    quality = main(cfg)
-    assert quality > 40
-    out = cfg.output_dir
-    for name in ("before.png", "after.png", "scene.ply", "scene_moved.ply", "transform.json"):
+def test_demo_registers_and_fuses_two_maps(tmp_path):
+    pair = dataclasses.replace(demo_pair(), scene=dataclasses.replace(demo_pair().scene, n_gaussians=12_000))
+    reg = dataclasses.replace(RegisterConfig(), dataset_views=2, view_width=96, view_height=72)
+    errors = main(DemoConfig(output_dir=tmp_path / "out", pair=pair, register=reg))
+    assert errors["RE_deg"] < 1.0 and errors["TE_pct"] < 1.0 and errors["SE_pct"] < 2.0
+    out = tmp_path / "out"
+    for name in ("inputs/robot_a.ply", "inputs/robot_b.ply", "ground_truth.json", "fused/transform.json",
+                 "fused/report.md", "fused/fused.ply", "fused/pair1_after.png"):
         assert (out / name).is_file(), name
-    T = Sim3.from_dict(json.loads((out / "transform.json").read_text())["T_moved_scene"])
-    scene, moved = read_ply(out / "scene.ply"), read_ply(out / "scene_moved.ply")
-    torch.testing.assert_close(moved.means.double(), T.apply(scene.means.double()), atol=1e-3, rtol=1e-5)
+    assert json.loads((out / "ground_truth.json").read_text())["errors"] == errors
 
 
 def test_scene_is_seeded_and_sane():

@@ -75,7 +75,7 @@ def _add_floaters(gmap: GaussianMap, fraction: float, lo: Tensor, hi: Tensor, g:
     f32 = torch.float32
     means = lo + (hi - lo) * torch.rand(n, 3, generator=g, dtype=torch.float64)
     base = gmap.log_scales.float().mean(0)
-    log_scales = base + math.log(3.0) * torch.rand(n, 3, generator=g) + 0.5
+    log_scales = base + math.log(2.0) * torch.rand(n, 3, generator=g)
     quats = torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1)
     feats = None
     if gmap.features is not None:
@@ -83,7 +83,7 @@ def _add_floaters(gmap: GaussianMap, fraction: float, lo: Tensor, hi: Tensor, g:
         feats = src + (0.3 / math.sqrt(src.shape[1])) * torch.randn(src.shape, generator=g)
     floaters = GaussianMap(
         means=means.to(f32), quats=quats, log_scales=log_scales.to(f32),
-        opacity_logits=(torch.rand(n, 1, generator=g) * 3 - 2),
+        opacity_logits=(torch.rand(n, 1, generator=g) * 3 - 3),  # opacity 0.05–0.5
         sh_dc=rgb_to_sh(torch.rand(n, 3, generator=g)),
         sh_rest=torch.zeros(n, gmap.sh_rest.shape[1], 3),
         features=feats, source="floaters", encoder=gmap.encoder,

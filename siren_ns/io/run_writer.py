@@ -22,7 +22,8 @@ import yaml
 
 from siren_ns.gaussians import SH_REST_SIZES, GaussianMap
 from siren_ns.io.nerfstudio_dataset import write_rendered_dataset
-from siren_ns.render import PinholeCameras, cameras_around
+from siren_ns.render import PinholeCameras
+from siren_ns.render.view_planning import plan_views
 
 METHOD_NAME = "semantic-splatfacto"
 
@@ -96,7 +97,7 @@ def write_nerfstudio_run(
     staging = run_dir.with_name(f".{timestamp}.tmp-{os.getpid()}")
     box = gmap.robust_box()
     if cameras is None:
-        cameras = cameras_around(*box, n_views, width, height)
+        cameras = plan_views(gmap, n_views, 0, width, height)
     try:
         write_rendered_dataset(gmap, cameras, staging / "dataset", background=torch.zeros(3))
         cfg = _run_config(gmap, output_dir, experiment, timestamp, run_dir / "dataset", len(cameras))

@@ -29,12 +29,16 @@ class CoarseConfig:
     method: Literal["r", "nr"] = "r"
     """SIREN-R (closed form inside RANSAC) or SIREN-NR (closed form on all correspondences)."""
     extract: ExtractConfig = field(default_factory=ExtractConfig)
+    """Which Gaussians take part (filters, text queries or the automatic rule)."""
     match: MatchConfig = field(default_factory=MatchConfig)
+    """How partners are drawn in feature space."""
     ransac: RansacConfig = field(default_factory=RansacConfig)
+    """SIREN-R's hypothesise-and-verify loop; its inlier threshold and voxel also define the support figures."""
     covariance_weight: float = 0.0
     """λ of the covariance term ‖s R Ȟp − Ȟq‖² in the final closed-form refit (0 = means only); Ȟp's axis
     labels are resolved against the means-only rotation first."""
     polish: PolishConfig = field(default_factory=PolishConfig)
+    """Scaled ICP on the Gaussian centres after the coarse solve."""
     min_inlier_fraction: float = 0.1
     """Fewer correspondences agreeing with the result than this fraction: not trusted (do the maps overlap?)."""
     min_coverage_fraction: float = 0.2

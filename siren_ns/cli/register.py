@@ -1,0 +1,246 @@
+"""ns-siren-register: register two or more Gaussian-splat maps with no initial guess and fuse them.
+
+    ns-siren-register --source A/config.yml --target B/config.yml --output-dir fused/
+    ns-siren-register --maps ref.ply b.ply c.ply --output-dir fused/     # each registered to the first
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field, replace
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Literal, Optional
+
+import torch
+import tyro
+from rich.console import Console
+
+from siren_ns.gaussians import GaussianMap
+from siren_ns.io import MapReadError, read_map, write_ply
+from siren_ns.io.atomic import write_text_atomic
+from siren_ns.io.run_writer import write_nerfstudio_run
+from siren_ns.registration.frames import in_data_frames
+from siren_ns.registration.fuse import FuseConfig, fuse
+from siren_ns.registration.lift import LiftConfig, lift_features
+from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair
+from siren_ns.registration.report import overlap_pictures, write_report
+
+
+class RegisterError(SystemExit):
+    """A clear, one-line failure: exit status 1, nothing written to the output folder."""
+
+    def __init__(self, message: str):
+        super().__init__(f"ns-siren-register: {message}")
+
+
+@dataclass
+class RegisterConfig:
+    """Register Gaussian-splat maps (nerfstudio runs or 3DGS .ply files) and fuse them into one."""
+
+    source: Optional[Path] = None
+    """Map to move: a nerfstudio run's config.yml (or its folder) or a 3DGS .ply."""
+    target: Optional[Path] = None
+    """Map whose frame the result is in."""
+    maps: tuple[Path, ...] = ()
+    """Instead of --source/--target: two or more maps, each registered to the first."""
+    output_dir: Path = Path("outputs/siren-fused")
+    """Receives transform.json, report.md with pictures, fused.ply and the fused map as a nerfstudio run."""
+    method: Literal["r", "nr"] = "r"
+    """SIREN-R (closed form inside RANSAC) or SIREN-NR (closed form alone)."""
+    queries: tuple[str, ...] = ()
+    """Text queries selecting the Gaussians to match (needs a CLIP-like encoder); default: automatic selection."""
+    fine: bool = False
+    """Fine photometric refinement: not available in this release (coarse registration only)."""
+    seed: int = 0
+    """Seed of every random choice."""
+    device: str = "cpu"
+    """Device for rendering and encoding views when features must be lifted (cpu, cuda)."""
+    force: bool = False
+    """Fuse and write even when the support is below the thresholds."""
+    experiment: str = "fused"
+    """Experiment name of the fused nerfstudio run."""
+    dataset_views: int = 24
+    """Views rendered from the fused map into its run's dataset (for ns-viewer and further training)."""
+    view_width: int = 320
+    """Width of the report's pictures and of the dataset's views, pixels."""
+    view_height: int = 240
+    """Height of the report's pictures and of the dataset's views, pixels."""
+    coarse: CoarseConfig = field(default_factory=CoarseConfig)
+    """Coarse-stage settings (--method, --queries and --seed above override theirs)."""
+    lift: LiftConfig = field(default_factory=LiftConfig)
+    """How features are made for maps that have none."""
+    fusion: FuseConfig = field(default_factory=FuseConfig)
+    """How the registered maps are merged."""
+
+
+def _package_version() -> str:
+    try:
+        return version("siren-ns")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _input_paths(cfg: RegisterConfig) -> list[Path]:
+    if cfg.maps and (cfg.source or cfg.target):
+        raise RegisterError("give either --maps or --source/--target, not both")
+    if cfg.maps:
+        if len(cfg.maps) < 2:
+            raise RegisterError("--maps needs at least two maps")
+        return list(cfg.maps)
+    if cfg.source is None or cfg.target is None:
+        raise RegisterError("give --source and --target (or --maps A B ...)")
+    return [cfg.target, cfg.source]
+
+
+def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Console) -> list[GaussianMap]:
+    """Every map with features of one encoder: lift them where missing or of another encoder."""
+    from siren_ns.semantics import EncoderWeightsMissing, available_encoders
+
+    have = {(m.encoder, m.features.shape[1]) for m in maps if m.features is not None}
+    if len(have) == 1 and all(m.features is not None for m in maps):
+        return maps
+    existing = {e for e, _ in have}
+    enc = next(iter(existing)) if len(existing) == 1 and next(iter(existing)) in available_encoders() else cfg.lift.encoder
+    lift = replace(cfg.lift, encoder=enc)
+    out = []
+    for m in maps:
+        if m.features is not None and m.encoder == enc:
+            out.append(m)
+            continue
+        why = "has no features" if m.features is None else f"has '{m.encoder}' features"
+        t = time.perf_counter()
+        with console.status(f"{Path(m.source).name} {why}: lifting '{enc}' features from rendered views") as st:
+            try:
+                m = lift_features(m, lift, lambda i, n: st.update(f"lifting '{enc}' features: view {i}/{n}"),
+                                  device=cfg.device)
+            except EncoderWeightsMissing as e:
+                raise RegisterError(f"{m.source} {why} and encoder '{enc}' cannot run: {e}") from None
+            except (KeyError, ValueError) as e:
+                raise RegisterError(f"{m.source}: lifting features failed: {e}") from None
+        console.print(f"lifted '{enc}' features onto {Path(m.source).name} in {time.perf_counter() - t:.1f} s "
+                      f"({m.extra['lifted']['views']} views, {m.extra['lifted']['seen_fraction']:.0%} of Gaussians seen)")
+        out.append(m)
+    return out
+
+
+def _relevancy_fn(encoder_name: str, queries: tuple[str, ...]):
+    from siren_ns.semantics import (EncoderWeightsMissing, available_encoders, encoder_has_text, get_encoder,
+                                    text_relevancy)
+
+    if encoder_name not in available_encoders() or not encoder_has_text(encoder_name):
+        raise RegisterError(f"--queries need an encoder with a text tower; these maps' features come from "
+                            f"'{encoder_name}', which has none (leave --queries out for automatic selection)")
+    try:
+        enc = get_encoder(encoder_name)
+    except EncoderWeightsMissing as e:
+        raise RegisterError(str(e)) from None
+    return lambda feats, qs: torch.stack([text_relevancy(enc, feats, q) for q in qs]).amax(0)
+
+
+def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
+    """Registers and fuses; returns the transform.json document. Raises RegisterError (a SystemExit)."""
+    console = console or Console()
+    t_start = time.perf_counter()
+    if cfg.fine:
+        raise RegisterError("the fine photometric stage is not available in this release; run without --fine")
+    paths = _input_paths(cfg)
+    maps = []
+    for p in paths:
+        try:
+            with console.status(f"reading {p}"):
+                maps.append(read_map(p))
+        except MapReadError as e:
+            raise RegisterError(str(e)) from None
+        console.print(f"read {p}: {len(maps[-1]):,} Gaussians"
+                      + (f", '{maps[-1].encoder}' features" if maps[-1].features is not None else ", no features"))
+    maps = _with_features(maps, cfg, console)
+    coarse = replace(cfg.coarse, method=cfg.method, seed=cfg.seed,
+                     extract=replace(cfg.coarse.extract, queries=tuple(cfg.queries)))
+    relevancy = _relevancy_fn(maps[0].encoder, cfg.queries) if cfg.queries else None
+
+    target, results = maps[0], []
+    for path, source in zip(paths[1:], maps[1:]):
+        with console.status(f"{path.name} → {paths[0].name}") as st:
+            try:
+                res = register_pair(source, target, coarse, lambda stage: st.update(f"{path.name} → {paths[0].name}: {stage}"),
+                                    relevancy)
+            except RegistrationError as e:
+                raise RegisterError(f"{path} → {paths[0]}: {e}; nothing was written") from None
+        console.print(f"{path.name} → {paths[0].name}: scale {res.T_target_source.s:.4g}, "
+                      f"{res.counts['inlier_pairs']:,} of {res.counts['matched_pairs']:,} pairs agree "
+                      f"({res.support['inlier_fraction']:.1%}), {res.seconds['total']:.1f} s")
+        if not res.trusted and not cfg.force:
+            raise RegisterError(f"{path} → {paths[0]}: not trusted: {res.reason}. Nothing was written "
+                                f"(--force writes it anyway)")
+        results.append(res)
+
+    fused = target
+    for source, res in zip(maps[1:], results):
+        fused, _ = fuse(fused, source, res.T_target_source, cfg.fusion)
+    fused = replace(fused, source=f"fused({', '.join(str(p) for p in paths)})")
+
+    out = cfg.output_dir
+    out.mkdir(parents=True, exist_ok=True)
+    staging = out / f".siren-staging-{os.getpid()}"
+    run_dir = None
+    try:
+        staging.mkdir()
+        pairs = []
+        with console.status("rendering before/after pictures"):
+            for k, (path, source, res) in enumerate(zip(paths[1:], maps[1:], results), start=1):
+                pics = overlap_pictures(target, source, res.T_target_source, staging, f"pair{k}",
+                                        cfg.view_width, cfg.view_height)
+                T_data = in_data_frames(res.T_target_source, source.extra, target.extra)
+                pairs.append({
+                    "source": str(path), "target": str(paths[0]),
+                    "T_target_source": res.T_target_source.to_dict(),
+                    "T_target_source_data_frames": None if T_data is None else T_data.to_dict(),
+                    "trusted": res.trusted, "reason": res.reason, "rule": res.rule,
+                    "counts": res.counts, "support": res.support, "seconds": res.seconds, "pictures": pics,
+                })
+        with console.status("writing the fused map (.ply and nerfstudio run)"):
+            write_ply(fused, staging / "fused.ply")
+            config = write_nerfstudio_run(fused, out, cfg.experiment, n_views=cfg.dataset_views,
+                                          width=cfg.view_width, height=cfg.view_height)
+            run_dir = config.parent
+        fused_info = {"gaussians": len(fused), "config": str(config), "ply": str(out / "fused.ply")}
+        doc = {
+            "siren_ns_version": _package_version(),
+            "method": "SIREN-R" if cfg.method == "r" else "SIREN-NR",
+            "fine": False,
+            "encoder": maps[0].encoder,
+            "reference": str(paths[0]),
+            "frames": "T_target_source maps the source map's model coordinates into the target's; "
+                      "T_target_source_data_frames does so between the runs' original data frames",
+            "pairs": pairs,
+            "fused": fused_info,
+            "seconds": time.perf_counter() - t_start,
+        }
+        if len(pairs) == 1:
+            doc["T_target_source"] = pairs[0]["T_target_source"]
+        write_text_atomic(staging / "transform.json", json.dumps(doc, indent=2))
+        report = write_report(staging / "report.md", "SIREN registration", pairs, fused_info)
+        write_text_atomic(staging / "report.md", report)
+        for f in staging.iterdir():
+            os.replace(f, out / f.name)
+    except BaseException:
+        if run_dir is not None:
+            shutil.rmtree(run_dir, ignore_errors=True)
+        raise
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    console.print(f"wrote {out}/transform.json, report.md, fused.ply ({len(fused):,} Gaussians) and the run "
+                  f"{config}\n  ns-viewer --load-config {config}")
+    return doc
+
+
+def entrypoint() -> None:
+    run(tyro.cli(RegisterConfig))
+
+
+if __name__ == "__main__":
+    entrypoint()

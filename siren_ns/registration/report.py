@@ -1,0 +1,64 @@
+"""report.md for a registration: what was matched, how well it is supported, and before/after pictures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from siren_ns.gaussians import GaussianMap
+from siren_ns.geometry.sim3 import Sim3
+from siren_ns.images import save_png
+from siren_ns.render import render_map
+from siren_ns.render.view_planning import plan_views
+
+
+def overlap_pictures(target: GaussianMap, source: GaussianMap, T_target_source: Sim3, folder: Path, name: str,
+                     width: int = 320, height: int = 240, n_views: int = 2) -> list[str]:
+    """Renders around the region where the registered source lands on the target: the target alone, both maps
+    before registration (source taken as if in the target's frame) and after. -> PNG file names written"""
+    moved = source.transformed(T_target_source)
+    lo_t, hi_t = target.robust_box()
+    m = moved.means
+    near = ((m >= lo_t) & (m <= hi_t)).all(-1)  # the moved source inside the target's box: the overlap
+    region = moved.select(near) if near.sum() >= 100 else target
+    cams = plan_views(region, n_views, 0, width, height, distance=0.8)
+    as_is = GaussianMap.concat([_plain(target), _plain(source)])
+    fused = GaussianMap.concat([_plain(target), _plain(moved)])
+    files = []
+    for label, gmap in (("target", target), ("before", as_is), ("after", fused)):
+        with torch.no_grad():
+            rgb = render_map(gmap, cams).rgb
+        fname = f"{name}_{label}.png"
+        save_png(folder / fname, torch.cat(list(rgb), dim=1))
+        files.append(fname)
+    return files
+
+
+def _plain(m: GaussianMap) -> GaussianMap:
+    from dataclasses import replace
+
+    return replace(m, features=None, encoder=None)
+
+
+def write_report(path: Path, title: str, pairs: list[dict], fused_info: dict) -> str:
+    """Markdown text of the report (also written to `path` by the caller)."""
+    lines = [f"# {title}", ""]
+    for p in pairs:
+        lines += [f"## {Path(p['source']).name} → {Path(p['target']).name}", ""]
+        lines.append(f"- trusted: **{p['trusted']}** ({p['reason']})")
+        lines.append(f"- selection: {p['rule']}")
+        T = p["T_target_source"]
+        lines.append(f"- scale {T['scale']:.6g}, translation {['%.4g' % v for v in T['translation']]}")
+        c, s = p["counts"], p["support"]
+        lines.append(f"- Gaussians: source {c['gaussians']['source']:,}, target {c['gaussians']['target']:,}; "
+                     f"selected {c['selected']['source']:,} / {c['selected']['target']:,}; "
+                     f"pairs {c['matched_pairs']:,}; inliers {c['inlier_pairs']:,} "
+                     f"({s['inlier_fraction']:.1%}, covering {s['coverage_voxels']} voxels, "
+                     f"{s['coverage_fraction']:.0%} of those matched)")
+        lines.append("- seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in p["seconds"].items()))
+        lines += ["", "| target | before | after |", "|---|---|---|",
+                  "| " + " | ".join(f"![{f}]({f})" for f in p["pictures"]) + " |", ""]
+    lines += ["## Fused map", "", f"- {fused_info['gaussians']:,} Gaussians", f"- nerfstudio run: `{fused_info['config']}`",
+              f"- .ply: `{fused_info['ply']}`", ""]
+    return "\n".join(lines)

@@ -1,0 +1,143 @@
+"""ns-siren-register end to end on generated maps: outputs, several maps, refusals and bad input."""
+
+import dataclasses
+import hashlib
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from siren_ns.bench.pairs import SUITES, make_registration_pair
+from siren_ns.cli.register import RegisterConfig, RegisterError, run
+from siren_ns.geometry.metrics import rotation_error_deg
+from siren_ns.geometry.sim3 import Sim3
+from siren_ns.io import read_map, write_ply
+from siren_ns.registration.frames import in_data_frames, model_from_data
+from siren_ns.registration.lift import LiftConfig, lift_features
+
+
+def _pair(seed=0, n=8_000, **kw):
+    cfg = SUITES["easy"](seed)
+    return make_registration_pair(dataclasses.replace(cfg, scene=dataclasses.replace(cfg.scene, n_gaussians=n), **kw))
+
+
+@pytest.fixture(scope="module")
+def maps(tmp_path_factory):
+    root = tmp_path_factory.mktemp("maps")
+    pair = _pair()
+    write_ply(pair.target, root / "a.ply")
+    write_ply(pair.source, root / "b.ply")
+    return root, pair
+
+
+def _cfg(out, **kw):
+    return dataclasses.replace(RegisterConfig(output_dir=out, dataset_views=2, view_width=96, view_height=72), **kw)
+
+
+def _digest(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_two_maps_register_fuse_and_write_everything(maps, tmp_path):
+    root, pair = maps
+    before = _digest(root / "b.ply")
+    doc = run(_cfg(tmp_path / "out", source=root / "b.ply", target=root / "a.ply"))
+    out = tmp_path / "out"
+    saved = json.loads((out / "transform.json").read_text())
+    assert saved["pairs"][0]["trusted"] and saved["method"] == "SIREN-R" and saved["encoder"] == "synthetic"
+    T = Sim3.from_dict(saved["T_target_source"])
+    assert rotation_error_deg(T.R, pair.T_target_source.R) < 1.0
+    assert torch.allclose(torch.tensor(saved["T_target_source"]["matrix"], dtype=torch.float64), T.matrix())
+    assert saved["pairs"][0]["T_target_source_data_frames"] is None  # .ply maps have no data frame
+    fused = read_map(out / "fused.ply")
+    assert len(fused) == len(pair.source) + len(pair.target) and fused.features is not None
+    run_map = read_map(doc["fused"]["config"])
+    assert len(run_map) == len(fused)
+    assert (out / "report.md").read_text().count(".png") >= 3
+    assert not list(out.glob(".siren-staging-*"))
+    assert _digest(root / "b.ply") == before  # inputs untouched
+
+
+def test_several_maps_each_registered_to_the_first(maps, tmp_path):
+    root, pair = maps
+    T_c_b = Sim3.random(torch.Generator().manual_seed(5), scale_range=(0.5, 2.0), max_translation=30.0)
+    write_ply(pair.source.transformed(T_c_b), tmp_path / "c.ply")
+    doc = run(_cfg(tmp_path / "out", maps=(root / "a.ply", root / "b.ply", tmp_path / "c.ply")))
+    assert len(doc["pairs"]) == 2
+    T_ab = Sim3.from_dict(doc["pairs"][0]["T_target_source"])
+    T_ac = Sim3.from_dict(doc["pairs"][1]["T_target_source"])
+    assert rotation_error_deg(T_ab.R, pair.T_target_source.R) < 1.0
+    assert rotation_error_deg(T_ac.R, (pair.T_target_source @ T_c_b.inverse()).R) < 1.0
+    assert doc["fused"]["gaussians"] == len(pair.target) + 2 * len(pair.source)
+
+
+def test_disjoint_maps_are_refused_and_nothing_is_written(tmp_path):
+    pair = _pair(seed=0, overlap=0.0)
+    write_ply(pair.target, tmp_path / "a.ply")
+    write_ply(pair.source, tmp_path / "b.ply")
+    out = tmp_path / "out"
+    with pytest.raises(RegisterError, match="not trusted") as e:
+        run(_cfg(out, source=tmp_path / "b.ply", target=tmp_path / "a.ply"))
+    assert e.value.code.startswith("ns-siren-register:")
+    assert not out.exists() or not any(out.iterdir())
+    forced = run(_cfg(out, source=tmp_path / "b.ply", target=tmp_path / "a.ply", force=True))
+    assert forced["pairs"][0]["trusted"] is False and (out / "fused.ply").is_file()
+
+
+def test_bad_inputs_are_named_and_refused(maps, tmp_path):
+    root, _ = maps
+    out = tmp_path / "out"
+    with pytest.raises(RegisterError, match="missing.ply"):
+        run(_cfg(out, source=tmp_path / "missing.ply", target=root / "a.ply"))
+    broken = tmp_path / "broken.ply"
+    broken.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nend_header\n\x00\x01")
+    digest = _digest(broken)
+    with pytest.raises(RegisterError, match="broken.ply"):
+        run(_cfg(out, source=broken, target=root / "a.ply"))
+    assert _digest(broken) == digest
+    with pytest.raises(RegisterError, match="--source and --target"):
+        run(_cfg(out, source=root / "b.ply"))
+    with pytest.raises(RegisterError, match="not available"):
+        run(_cfg(out, source=root / "b.ply", target=root / "a.ply", fine=True))
+    with pytest.raises(RegisterError, match="text tower"):
+        run(_cfg(out, source=root / "b.ply", target=root / "a.ply", queries=("chair",)))
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_lifting_gives_plain_maps_unit_features_from_rendered_views():
+    pair = _pair(seed=1, n=4000)
+    plain = dataclasses.replace(pair.source, features=None, encoder=None)
+    lifted = lift_features(plain, LiftConfig(outside_views=4, inside_views=1, width=96, height=72))
+    assert lifted.encoder == "xfeat" and lifted.features.shape == (len(plain), 64)
+    assert torch.allclose(lifted.features.float().norm(dim=-1), torch.ones(len(plain)), atol=1e-2)
+    assert lifted.extra["lifted"]["views"] == 5 and lifted.extra["lifted"]["seen_fraction"] > 0.2
+    assert torch.equal(lifted.means, plain.means)
+
+
+def test_transform_in_data_frames_undoes_both_dataparser_transforms():
+    g = torch.Generator().manual_seed(3)
+    T_model_data = {}
+    extras = []
+    for _ in range(2):
+        T = Sim3.random(g)
+        M = torch.cat((T.R, T.t[:, None] / 1.0), 1)
+        dp = {"transform": M.tolist(), "scale": 0.37}
+        extras.append({"dataparser_transforms": dp})
+        T_model_data[len(T_model_data)] = model_from_data(dp)
+    x = torch.randn(10, 3, dtype=torch.float64)
+    assert torch.allclose(T_model_data[0].apply(x), 0.37 * (x @ torch.tensor(extras[0]["dataparser_transforms"]["transform"])[:, :3].T.double()
+                                                          + torch.tensor(extras[0]["dataparser_transforms"]["transform"])[:, 3].double()))
+    T_model = Sim3.random(g)
+    T_data = in_data_frames(T_model, extras[0], extras[1])  # source run 0, target run 1
+    x_src_data = torch.randn(5, 3, dtype=torch.float64)
+    via_models = T_model_data[1].inverse().apply(T_model.apply(T_model_data[0].apply(x_src_data)))
+    assert torch.allclose(T_data.apply(x_src_data), via_models, atol=1e-9)
+    assert in_data_frames(T_model, {}, extras[1]) is None
+
+
+def test_command_is_installed_with_help():
+    exe = [sys.executable, "-m", "siren_ns.cli.register", "--help"]
+    res = subprocess.run(exe, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and "--output-dir" in res.stdout and "--coarse.covariance-weight" in res.stdout
