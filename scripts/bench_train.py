@@ -19,6 +19,12 @@ set-up alone is `peak_setup_mib`.
     python scripts/bench_train.py --device cpu --data fox --downscale 8 --iters 5   # ours only
 
 Stock splatfacto calls .cuda(), so on a CPU only semantic-splatfacto runs.
+
+Diagnostics (CUDA), on the last steps, which are then left out of the timing: `--sync-steps M`
+counts the host-device synchronisations per step (torch.cuda.set_sync_debug_mode, with the source
+lines that caused them), and `--profile K` runs torch.profiler over the last K steps and writes the
+top operators and kernels, launch and sync counts per step (and a gzipped Chrome trace with
+--trace) into `--profile-dir`.
 """
 
 from __future__ import annotations
@@ -48,7 +54,7 @@ def _parse(value: str):
 
 
 def build_config(method: str, data: Path, downscale: int, iters: int, device: str, out_dir: Path,
-                 cache_dir: Path, seed: int, encoder: str, model_sets=()):
+                 cache_dir: Path, seed: int, encoder: str, model_sets=(), opt_sets=()):
     if method == "splatfacto":
         from nerfstudio.configs.method_configs import method_configs
 
@@ -66,6 +72,13 @@ def build_config(method: str, data: Path, downscale: int, iters: int, device: st
             setattr(cfg.pipeline.model, key, _parse(value))
     else:
         raise ValueError(method)
+    for kv in opt_sets:  # GROUP.FIELD=VALUE on an optimizer config, e.g. semantic_field.fused=false
+        key, value = kv.split("=", 1)
+        group, name = key.split(".", 1)
+        opt = cfg.optimizers[group]["optimizer"]
+        if not hasattr(opt, name):
+            raise ValueError(f"--opt {kv}: the {group} optimizer config has no field {name!r}")
+        setattr(opt, name, _parse(value))
     cfg.machine.device_type = device
     cfg.machine.seed = seed
     cfg.machine.num_devices = 1
@@ -93,6 +106,116 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
+class Diagnostics:
+    """Sync counting (steps sync_from … prof_from − 1) and profiling (prof_from … iters − 1)."""
+
+    def __init__(self, args, sync_from: int, prof_from: int):
+        self.args, self.sync_from, self.prof_from = args, sync_from, prof_from
+        self.syncs: dict[int, list] = {}
+        self.prof = None
+        self._warn_cm = None
+        self._current = None
+
+    def _on_warning(self, message, category, filename, lineno, file=None, line=None):
+        import traceback
+
+        text = str(message)
+        if "synchroniz" not in text:
+            return
+        frames = [f for f in traceback.extract_stack()[:-1] if "warnings" not in f.filename]
+        where = [f"{Path(f.filename).parent.name}/{Path(f.filename).name}:{f.lineno} {f.name}" for f in frames[-4:]]
+        self.syncs.setdefault(self._current, []).append(" <- ".join(reversed(where)))
+
+    def begin(self, step: int) -> None:
+        import torch
+
+        self._current = step
+        if step == self.sync_from and self.prof_from > self.sync_from:
+            import warnings
+
+            self._warn_cm = warnings.catch_warnings()
+            self._warn_cm.__enter__()
+            warnings.simplefilter("always")
+            warnings.showwarning = self._on_warning
+            torch.cuda.set_sync_debug_mode("warn")
+        if step == self.prof_from and self.args.profile:
+            if self._warn_cm is not None:
+                torch.cuda.set_sync_debug_mode(0)
+                self._warn_cm.__exit__(None, None, None)
+                self._warn_cm = None
+            from torch.profiler import ProfilerActivity, profile
+
+            acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if torch.cuda.is_available() else [])
+            self.prof = profile(activities=acts)
+            self.prof.__enter__()
+
+    def end(self, step: int) -> None:
+        import torch
+
+        if step == self.args.iters - 1:
+            if self._warn_cm is not None:
+                torch.cuda.set_sync_debug_mode(0)
+                self._warn_cm.__exit__(None, None, None)
+                self._warn_cm = None
+            if self.prof is not None:
+                if torch.cuda.is_available():
+                    torch.cuda.synchronize()
+                self.prof.__exit__(None, None, None)
+
+    def summary(self) -> dict:
+        out: dict = {}
+        n_sync = self.prof_from - self.sync_from
+        if n_sync > 0:
+            from collections import Counter
+
+            per_step = [len(self.syncs.get(s, [])) for s in range(self.sync_from, self.prof_from)]
+            where = Counter(w for s in self.syncs.values() for w in s)
+            out["syncs_per_step"] = per_step
+            out["sync_sites"] = [{"count_per_step": c / n_sync, "stack": w} for w, c in where.most_common(25)]
+        if self.prof is not None:
+            out["profile"] = self._profile_summary()
+        return out
+
+    def _profile_summary(self) -> dict:
+        import gzip
+        import shutil
+
+        k = self.args.profile
+        events = self.prof.key_averages()
+
+        def dev(e):
+            return getattr(e, "self_device_time_total", None) or getattr(e, "self_cuda_time_total", 0)
+
+        rows = [{"name": e.key, "count": e.count / k, "self_cpu_us": e.self_cpu_time_total / k,
+                 "cpu_total_us": e.cpu_time_total / k, "self_device_us": dev(e) / k} for e in events]
+        api = {r["name"]: r for r in rows if r["name"].startswith("cuda") or r["name"].startswith("cu")}
+        kernels_us = sum(r["self_device_us"] for r in rows)
+        launches = sum(r["count"] for n, r in api.items() if "Launch" in n)
+        summary = {
+            "steps": k,
+            "device_time_per_step_us": kernels_us,
+            "kernel_launches_per_step": launches,
+            "runtime_api_per_step": {n: {"count": r["count"], "self_cpu_us": r["self_cpu_us"]} for n, r in
+                                     sorted(api.items(), key=lambda kv: -kv[1]["self_cpu_us"])[:12]},
+            "top_device": sorted(rows, key=lambda r: -r["self_device_us"])[:30],
+            "top_cpu_ops": sorted([r for r in rows if r["name"] not in api], key=lambda r: -r["cpu_total_us"])[:40],
+        }
+        d = self.args.profile_dir
+        if d is not None:
+            d.mkdir(parents=True, exist_ok=True)
+            stem = f"profile_{self.args.worker}{self.args.tag}"
+            (d / f"{stem}.txt").write_text(
+                events.table(sort_by="self_cuda_time_total", row_limit=40) + "\n\n"
+                + events.table(sort_by="cpu_time_total", row_limit=60))
+            if self.args.trace:
+                raw = d / f"{stem}.trace.json"
+                self.prof.export_chrome_trace(str(raw))
+                with open(raw, "rb") as f_in, gzip.open(f"{raw}.gz", "wb") as f_out:
+                    shutil.copyfileobj(f_in, f_out)
+                raw.unlink()
+        return summary
+
+
 def worker(args) -> dict:
     """Train one method in this process; return its measurements."""
     import torch
@@ -103,7 +226,7 @@ def worker(args) -> dict:
     device = args.device
     tmp = Path(tempfile.mkdtemp(prefix=f"bench_{args.worker}_"))
     cfg = build_config(args.worker, Path(args.data), args.downscale, args.iters, device, tmp / "runs",
-                       tmp / "features", args.seed, args.encoder, args.set)
+                       tmp / "features", args.seed, args.encoder, args.set, args.opt)
     cfg.set_timestamp()
     cfg.save_config()
     if device == "cuda":
@@ -120,14 +243,24 @@ def worker(args) -> dict:
     starts: dict[int, float] = {}
     iter_s: dict[int, float] = {}
     counts: dict[int, int] = {}
+    cuda = device == "cuda"
+    n_prof = args.profile  # CPU: operator times only
+    n_sync = args.sync_steps if cuda else 0
+    prof_from = args.iters - n_prof
+    sync_from = prof_from - n_sync
+    diag = Diagnostics(args, sync_from, prof_from) if (n_prof or n_sync) else None
 
     def begin(step: int) -> None:
         _sync(device)
+        if diag:
+            diag.begin(step)
         starts[step] = time.perf_counter()
 
     def end(step: int) -> None:
         _sync(device)
         iter_s[step] = time.perf_counter() - starts[step]
+        if diag:
+            diag.end(step)
         counts[step] = trainer.pipeline.model.num_points
         if args.progress and (step + 1) % args.progress == 0:
             print(f"  [{args.worker}] step {step + 1}/{args.iters}: {iter_s[step] * 1e3:.2f} ms, "
@@ -142,7 +275,7 @@ def worker(args) -> dict:
     _sync(device)
     train_s = time.perf_counter() - t1
 
-    steps = sorted(iter_s)
+    steps = sorted(s for s in iter_s if s < sync_from)  # diagnosed steps are not timed
     warmup = args.warmup if any(s >= args.warmup for s in steps) else 0  # tiny dry runs: time every step
     timed = [s for s in steps if s >= warmup]
     ms = [iter_s[s] * 1e3 for s in timed]
@@ -184,6 +317,16 @@ def worker(args) -> dict:
         result["model_overrides"] = list(args.set)
         result["semantic_field_impl"] = getattr(model.semantic_field, "implementation", None)
         result["feature_dim"] = model.feature_dim
+        result["semantic_cuda_graphs"] = len(model.__dict__.get("_semantic_graphs", {}))
+        result["semantic_cuda_graph_failed"] = bool(model.__dict__.get("_semantic_graph_failed"))
+    if diag:
+        result["diagnostics"] = diag.summary()
+    try:
+        from torch._dynamo.utils import counters
+
+        result["dynamo_counters"] = {k: dict(v) for k, v in counters.items() if k in ("stats", "graph_break") and v}
+    except Exception:  # noqa: BLE001 - informational only
+        pass
     if args.list_modules:
         import importlib.metadata as md
 
@@ -230,6 +373,13 @@ def main() -> None:
     p.add_argument("--methods", default=None, help="comma-separated (default: both on CUDA, ours only on CPU)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a semantic-splatfacto model config field (repeatable)")
+    p.add_argument("--opt", action="append", default=[], metavar="GROUP.FIELD=VALUE",
+                   help="override a field of one optimizer group's config (repeatable)")
+    p.add_argument("--sync-steps", type=int, default=0, help="count host syncs over this many steps (CUDA)")
+    p.add_argument("--profile", type=int, default=0, help="torch.profiler over the last this many steps")
+    p.add_argument("--profile-dir", type=Path, default=None, help="where profile tables (and traces) go")
+    p.add_argument("--trace", action="store_true", help="also write a gzipped Chrome trace of the profile")
+    p.add_argument("--tag", default="", help="suffix for profile file names")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--progress", type=int, default=100, help="print every this many steps (0: never)")
     p.add_argument("--timeout", type=float, default=None, help="seconds per method's subprocess")
@@ -269,6 +419,13 @@ def main() -> None:
                 cmd.append("--list-modules")
             for kv in args.set:
                 cmd += ["--set", kv]
+            for kv in args.opt:
+                cmd += ["--opt", kv]
+            cmd += ["--sync-steps", str(args.sync_steps), "--profile", str(args.profile), "--tag", args.tag]
+            if args.profile_dir is not None:
+                cmd += ["--profile-dir", str(args.profile_dir.resolve())]
+            if args.trace:
+                cmd.append("--trace")
             print(f"== {m}: {args.iters} iterations on {args.device}", flush=True)
             t0 = time.perf_counter()
             try:

@@ -85,3 +85,68 @@ def test_torch_cpu_matches_gsplat_cuda(sh_degree, n_features, seed):
     assert max(rec["grad_rel"]) < 2e-2 and rec["means2d_grad_rel"] < 2e-2 and rec["absgrad_rel"] < 2e-2
     if n_features:
         assert rec["features_rel"] < 1e-3
+
+
+def test_hash_grid_cuda_matches_cpu():
+    from siren_ns.method.hashgrid import HashGridEncoding
+
+    enc = HashGridEncoding(num_levels=16, log2_hashmap_size=19)
+    x = torch.rand(5000, 3, generator=torch.Generator().manual_seed(0))
+    up = torch.randn(5000, 32, generator=torch.Generator().manual_seed(1))
+    (enc(x) * up).sum().backward()
+    cpu_out, cpu_grad = enc(x).detach(), enc.hash_table.grad.clone()
+    enc.hash_table.grad = None
+    enc = enc.cuda()
+    out = enc(x.cuda())
+    (out * up.cuda()).sum().backward()
+    assert _rel(out.detach().cpu(), cpu_out) < 1e-6
+    assert _rel(enc.hash_table.grad.cpu(), cpu_grad) < 1e-5
+
+
+def test_cuda_graphed_semantic_loss_matches_eager_and_never_syncs():
+    """Five Adam steps of the semantic field, eager and CUDA-graphed (the model's own code path):
+    same losses and parameters; the graphed steps make no host sync."""
+    import copy
+    from types import SimpleNamespace
+
+    from siren_ns.method.field import SemanticField
+    from siren_ns.method.model import SemanticSplatfactoModel
+
+    torch.manual_seed(0)
+    aabb = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    eager_field = SemanticField(aabb, 64, implementation="torch").cuda()
+    graph_field = copy.deepcopy(eager_field)
+
+    def namespace(field, graph):
+        cfg = SimpleNamespace(semantic_cuda_graph=graph, semantic_moves_geometry=False, semantic_l2_weight=1.0,
+                              semantic_cos_weight=0.5)
+        ns = SimpleNamespace(config=cfg, semantic_field=field)
+        ns._graphed_semantic_loss = lambda *a: SemanticSplatfactoModel._graphed_semantic_loss(ns, *a)
+        return ns
+
+    models = [namespace(eager_field, False), namespace(graph_field, True)]
+    opts = [torch.optim.Adam(m.semantic_field.parameters(), lr=1e-2, eps=1e-15) for m in models]
+    g = torch.Generator(device="cuda").manual_seed(3)
+    for step in range(6):
+        pts = torch.randn(4096, 3, device="cuda", generator=g) * 1.5
+        tgt = torch.nn.functional.normalize(torch.randn(4096, 64, device="cuda", generator=g), dim=-1)
+        w = (torch.rand(4096, device="cuda", generator=g) > 0.2).float()
+        losses = []
+        for m, opt in zip(models, opts):
+            opt.zero_grad()
+            if step >= 2 and m.config.semantic_cuda_graph:
+                torch.cuda.set_sync_debug_mode("error")
+            try:
+                l2, cos = SemanticSplatfactoModel._semantic_loss(m, pts, tgt, w)
+                (l2 + cos).backward()
+                opt.step()
+            finally:
+                torch.cuda.set_sync_debug_mode(0)
+            losses.append(torch.stack((l2, cos)).detach())
+        assert _rel(losses[1], losses[0]) < 1e-4, (step, losses)
+    assert len(graph_field.__dict__.get("_semantic_graphs", {})) == 0  # graphs live on the model, not the field
+    assert len(models[1].__dict__["_semantic_graphs"]) == 1
+    # (Atomic adds into the table's gradient sum in a varying order, and Adam with eps 1e-15 turns
+    # round-off-sized gradients into full steps: parameters agree closely, not bit for bit.)
+    for a, b in zip(eager_field.parameters(), graph_field.parameters()):
+        assert _rel(b.detach(), a.detach()) < 2e-3

@@ -76,9 +76,10 @@ def test_heldout_feature_cosine_beats_mean_feature_baseline(trained):
         batch = dict(dm.cached_eval[i], semantic_features=dm.eval_features[i])
         with torch.no_grad():
             out = model.get_outputs_for_camera(dm.eval_dataset.cameras[i : i + 1])
-            pts, target = model._semantic_samples(out, batch, 4096, generator=torch.Generator().manual_seed(i))
-            ours.append(torch.nn.functional.cosine_similarity(model.semantic_field(pts), target, dim=-1).mean())
-        baseline.append((target @ mean_dir).mean())
+            pts, target, w = model._semantic_samples(out, batch, 4096, generator=torch.Generator().manual_seed(i))
+            cos = torch.nn.functional.cosine_similarity(model.semantic_field(pts), target, dim=-1)
+            ours.append((cos * w).sum() / w.sum())
+        baseline.append(((target @ mean_dir) * w).sum() / w.sum())
     ours, baseline = torch.stack(ours).mean().item(), torch.stack(baseline).mean().item()
     print(f"held-out feature cosine: field {ours:.4f}, mean-feature baseline {baseline:.4f}")
     assert ours > baseline + 0.01
@@ -250,3 +251,86 @@ def test_ns_viewer_serves_a_written_run(written_run):
             proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+def test_closed_form_viewmat_is_the_inverse_pose():
+    from siren_ns.method.model import c2w_opencv_from_nerfstudio, viewmats_from_nerfstudio
+    from siren_ns.render.cameras import OPENCV_TO_OPENGL
+
+    g = torch.Generator().manual_seed(0)
+    q = torch.nn.functional.normalize(torch.randn(5, 4, generator=g, dtype=torch.float64), dim=-1)
+    w, x, y, z = q.unbind(-1)
+    R = torch.stack((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), -1).view(5, 3, 3)
+    c2w_gl = torch.cat((R, torch.randn(5, 3, 1, generator=g, dtype=torch.float64) * 10), -1)
+    full = torch.eye(4, dtype=torch.float64).repeat(5, 1, 1)
+    full[:, :3] = c2w_gl
+    torch.testing.assert_close(c2w_opencv_from_nerfstudio(c2w_gl), full @ OPENCV_TO_OPENGL)
+    torch.testing.assert_close(viewmats_from_nerfstudio(c2w_gl), torch.linalg.inv(full @ OPENCV_TO_OPENGL))
+
+
+def test_feature_sampler_matches_the_cache_sampler():
+    from siren_ns.method.model import sample_features_at
+    from siren_ns.semantics.cache import sample_features
+
+    g = torch.Generator().manual_seed(1)
+    fmap = torch.randn(12, 20, 8, generator=g).half()
+    uv = torch.rand(300, 2, generator=g) * torch.tensor([160.0, 96.0])
+    torch.testing.assert_close(sample_features_at(fmap, uv[:, 0], uv[:, 1], 160, 96),
+                               sample_features(fmap, uv, (160, 96)), rtol=1e-5, atol=1e-6)
+
+
+def _sampling_model(min_alpha=0.5):
+    from types import SimpleNamespace
+
+    from siren_ns.method.model import SemanticSplatfactoModel
+
+    cfg = SimpleNamespace(semantic_min_alpha=min_alpha, semantic_moves_geometry=False)
+    model = SimpleNamespace(config=cfg)
+    model._pixel_table = lambda H, W, device: SemanticSplatfactoModel._pixel_table(model, H, W, device)
+    return SimpleNamespace(config=cfg, sample=lambda *a, **k: SemanticSplatfactoModel._semantic_samples(model, *a, **k))
+
+
+def _sampling_outputs(alpha):
+    H, W = alpha.shape
+    K = torch.tensor([[50.0, 0, W / 2], [0, 50.0, H / 2], [0, 0, 1]])
+    depth = torch.rand(H, W, 1, generator=torch.Generator().manual_seed(5)) + 1
+    return {"accumulation": alpha[..., None], "expected_depth": depth, "K": K, "c2w_opencv": torch.eye(4)}
+
+
+def test_fixed_size_sampling_draws_covered_pixels_without_replacement():
+    g = torch.Generator().manual_seed(2)
+    H, W = 30, 40
+    alpha = (torch.rand(H, W, generator=g) > 0.3).float()  # about 840 covered pixels
+    out, m = _sampling_outputs(alpha), _sampling_model()
+    batch = {"semantic_features": torch.randn(6, 8, 4)}
+    counts = torch.zeros(H * W)
+    for i in range(200):
+        pts, tgt, w = m.sample(out, batch, 256, generator=torch.Generator().manual_seed(i))
+        assert pts.shape == (256, 3) and tgt.shape == (256, 4) and torch.equal(w, torch.ones(256))
+        # Points lie on their pixels' rays at the rendered depth: recover the pixels.
+        uv = pts[:, :2] / pts[:, 2:] * 50 + torch.tensor([W / 2, H / 2])
+        pix = (uv[:, 1] - 0.5).round().long() * W + (uv[:, 0] - 0.5).round().long()
+        assert torch.unique(pix).numel() == 256 and (alpha.flatten()[pix] > 0.5).all()
+        torch.testing.assert_close(pts[:, 2], out["expected_depth"].flatten()[pix])
+        counts[pix] += 1
+    covered = alpha.flatten() > 0.5
+    assert counts[~covered].sum() == 0
+    expected = 200 * 256 / covered.sum()  # uniform over the covered pixels
+    assert (counts[covered].mean() - expected).abs() < 1e-3 and counts[covered].std() < 0.25 * expected
+
+    # Fewer covered pixels than asked for: all of them, and weight 0 (with finite points) for the rest.
+    alpha = torch.zeros(H, W)
+    alpha[3, 5:15] = 0.9
+    pts, tgt, w = m.sample(_sampling_outputs(alpha), batch, 64)
+    assert w.sum() == 10 and torch.isfinite(pts).all() and (pts[w == 0] == 0).all()
+    # The weighted loss is the mean over the covered samples.
+    from siren_ns.method.model import semantic_loss_terms
+
+    psi = torch.nn.Linear(3, 4)
+    l2, cos = semantic_loss_terms(psi, pts, tgt, w, 1.0, 0.5)
+    keep = w > 0
+    pred = psi(pts[keep])
+    torch.testing.assert_close(l2, (pred - tgt[keep]).pow(2).sum(-1).mean())
+    torch.testing.assert_close(cos, -0.5 * torch.nn.functional.cosine_similarity(pred, tgt[keep], dim=-1).mean())

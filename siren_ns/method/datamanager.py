@@ -85,11 +85,17 @@ class SemanticDatamanager(FullImageDatamanager):
         from siren_ns.semantics.cache import FeatureCache
 
         images = [d["image"].float() / 255 if d["image"].dtype == torch.uint8 else d["image"] for d in cached]
-        return [f.half() for f in FeatureCache(self.config.feature_cache_dir).get(images, self.encoder)]
+        feats = [f.half() for f in FeatureCache(self.config.feature_cache_dir).get(images, self.encoder)]
+        # Kept where the images are kept: on the GPU, a step then copies nothing from the host (a
+        # copy from pageable memory waits for the GPU).
+        if self.config.cache_images == "gpu":
+            feats = [f.to(self.device) for f in feats]
+        return feats
 
     @cached_property
     def train_features(self) -> List[torch.Tensor]:
-        """Per training image, [h, w, D] float16 features of the (undistorted) cached image."""
+        """Per training image, [h, w, D] float16 features of the (undistorted) cached image, on the
+        datamanager's device when images are cached there (`cache_images` "gpu")."""
         return self._features(self.cached_train)
 
     @cached_property

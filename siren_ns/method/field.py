@@ -24,11 +24,19 @@ def tcnn_usable() -> bool:
     return torch.cuda.is_available() and importlib.util.find_spec("tinycudann") is not None
 
 
+IMPLEMENTATIONS = ("auto", "tcnn", "torch", "nerfstudio")
+"""Semantic-field implementations: tinycudann's grid and MLP; our vectorised torch grid
+(siren_ns.method.hashgrid) with a torch MLP; nerfstudio's torch grid (a slow reference: it
+gathers the 8 corners one by one and copies its constants from the host on every call)."""
+
+
 class SemanticField(nn.Module):
     """ψ(x): hash-grid encoding of the contracted position, then an MLP to D features.
 
-    tinycudann is used when importable on CUDA, nerfstudio's torch hash grid otherwise; the two have
-    different state dicts, which is why every checkpoint also carries ψ(μ) baked per Gaussian.
+    implementation: "auto" takes tinycudann when importable on CUDA and our vectorised torch grid
+    otherwise; "nerfstudio" takes nerfstudio's torch grid. The torch grids share one state dict (the
+    table `encoding.hash_table` [L·T, F] and the MLP's layers); tinycudann's differs, which is why
+    every checkpoint also carries ψ(μ) baked per Gaussian.
     """
 
     def __init__(
@@ -48,16 +56,22 @@ class SemanticField(nn.Module):
         from nerfstudio.field_components.encodings import HashEncoding
         from nerfstudio.field_components.mlp import MLP
 
+        from siren_ns.method.hashgrid import HashGridEncoding
+
+        if implementation not in IMPLEMENTATIONS:
+            raise ValueError(f"unknown semantic-field implementation {implementation!r}: expected one of {IMPLEMENTATIONS}")
         impl = ("tcnn" if tcnn_usable() else "torch") if implementation == "auto" else implementation
         self.implementation = impl
         self.register_buffer("aabb", aabb.detach().clone().float())
-        self.encoding = HashEncoding(
-            num_levels=num_levels, min_res=min_res, max_res=max_res, log2_hashmap_size=log2_hashmap_size,
-            features_per_level=features_per_level, implementation=impl,
-        )
+        grid = dict(num_levels=num_levels, min_res=min_res, max_res=max_res, log2_hashmap_size=log2_hashmap_size,
+                    features_per_level=features_per_level)
+        if impl == "torch":
+            self.encoding = HashGridEncoding(**grid)
+        else:
+            self.encoding = HashEncoding(**grid, implementation="torch" if impl == "nerfstudio" else impl)
         self.mlp = MLP(
             in_dim=num_levels * features_per_level, num_layers=num_layers, layer_width=hidden_dim, out_dim=out_dim,
-            activation=nn.ReLU(), out_activation=None, implementation=impl,
+            activation=nn.ReLU(), out_activation=None, implementation="tcnn" if impl == "tcnn" else "torch",
         )
 
     def forward(self, x: Tensor) -> Tensor:
@@ -66,7 +80,10 @@ class SemanticField(nn.Module):
         return self.mlp(h).float()
 
     @torch.no_grad()
-    def query_chunked(self, x: Tensor, chunk: int = 65536) -> Tensor:
-        """ψ at many points without building a graph. x: [N, 3] -> [N, D]"""
+    def query_chunked(self, x: Tensor, chunk: int = 8192) -> Tensor:
+        """ψ at many points without building a graph. x: [N, 3] -> [N, D]
+
+        (The vectorised grid holds all P·L·8 corner indices, weights and features at once, several
+        KiB per point at 16 levels: the chunk keeps that transient memory to tens of MiB.)"""
         return torch.cat([self(x[i : i + chunk]) for i in range(0, x.shape[0], chunk)]) if len(x) else \
             x.new_zeros((0, self.mlp.out_dim))

@@ -30,7 +30,6 @@ from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoMode
 
 from siren_ns.method.field import SemanticField
 from siren_ns.render import rasterize
-from siren_ns.render.cameras import OPENCV_TO_OPENGL
 
 SEMANTIC_PARAM = "semantic_features"
 """Name of the baked per-Gaussian features in `gauss_params` (checkpoint key `_model.gauss_params.semantic_features`)."""
@@ -42,14 +41,80 @@ def lpips_weights_available() -> bool:
     return (Path(torch.hub.get_dir()) / "checkpoints" / LPIPS_BACKBONE).is_file()
 
 
+def c2w_opencv_from_nerfstudio(c2w_gl: Tensor) -> Tensor:
+    """nerfstudio camera-to-world [C, 3, 4] (OpenGL axes) -> camera-to-world [C, 4, 4] (OpenCV axes).
+
+    Right-multiplying by diag(1, −1, −1, 1) negates the y and z columns; written with slices and no
+    host constant, so that nothing is copied to the device.
+    """
+    R, t = c2w_gl[:, :3, :3], c2w_gl[:, :3, 3:4]
+    top = torch.cat((R[..., :1], -R[..., 1:3], t), -1)  # [C, 3, 4]
+    bottom = torch.zeros_like(top[:, :1])
+    bottom[..., 3] = 1
+    return torch.cat((top, bottom), 1)
+
+
+def rigid_inverse(T: Tensor) -> Tensor:
+    """[C, 4, 4] rigid transforms [R, t; 0, 1] -> their inverses [Rᵀ, −Rᵀt; 0, 1], in closed form
+    (`torch.linalg.inv` checks for singular input on the host, which waits for the GPU)."""
+    Rt = T[:, :3, :3].transpose(1, 2)
+    return torch.cat((torch.cat((Rt, -Rt @ T[:, :3, 3:4]), -1), T[:, 3:4]), 1)
+
+
 def viewmats_from_nerfstudio(c2w_gl: Tensor) -> Tensor:
     """nerfstudio camera-to-world [C, 3, 4] (OpenGL axes) -> world-to-camera [C, 4, 4] (OpenCV axes).
 
+    The pose is rigid (nerfstudio's camera optimiser applies SE(3) corrections to rigid poses).
     (splatfacto's own helper is wrapped in torch.compile, which costs a C++ build on CPUs.)
     """
-    c2w = torch.eye(4, dtype=c2w_gl.dtype, device=c2w_gl.device).repeat(c2w_gl.shape[0], 1, 1)
-    c2w[:, :3, :4] = c2w_gl[:, :3, :4]
-    return torch.linalg.inv(c2w @ OPENCV_TO_OPENGL.to(c2w))
+    return rigid_inverse(c2w_opencv_from_nerfstudio(c2w_gl))
+
+
+def _normalized_grid_sample(fmap: Tensor, grid: Tensor) -> Tensor:
+    """Bilinear samples of a feature map, renormalised: `siren_ns.semantics.cache.sample_features`
+    with the positions already in grid_sample's normalised coordinates (so that no host-side
+    constant is copied to the device, a sync, on every step).
+
+    fmap: [h, w, D] covering the image; grid: [P, 2] (x, y) in [−1, 1] (align_corners=False,
+    border padding) -> [P, D] unit length.
+    """
+    src = fmap.permute(2, 0, 1)[None].to(grid.dtype)
+    out = torch.nn.functional.grid_sample(src, grid.view(1, 1, -1, 2), mode="bilinear", padding_mode="border",
+                                          align_corners=False)
+    return torch.nn.functional.normalize(out[0, :, 0].T, dim=-1)
+
+
+def sample_features_at(fmap: Tensor, u: Tensor, v: Tensor, W: int, H: int) -> Tensor:
+    """`siren_ns.semantics.cache.sample_features(fmap, stack((u, v), -1), (W, H))` without its
+    host-side constant. fmap: [h, w, D] covering the W x H image; u, v: [P] pixel coordinates
+    (pixel (i, j)'s centre is (i + 0.5, j + 0.5)) -> [P, D] unit length."""
+    return _normalized_grid_sample(fmap, torch.stack((u * (2.0 / W) - 1.0, v * (2.0 / H) - 1.0), -1))
+
+
+def semantic_loss_terms(psi: torch.nn.Module, points: Tensor, target: Tensor, weight: Tensor, l2_weight: float,
+                        cos_weight: float) -> Tuple[Tensor, Tensor]:
+    """γ‖I_f − Î_f‖² and −β·cos(I_f, Î_f), each a weighted mean over the samples (0 when all weights are 0).
+
+    psi: the field; points: [P, 3] world; target: [P, D] unit; weight: [P] (0 or 1) -> two scalars.
+    """
+    pred = psi(points)
+    denom = weight.sum().clamp_min(1.0)
+    l2 = ((pred - target).pow(2).sum(-1) * weight).sum() / denom
+    cos = (torch.nn.functional.cosine_similarity(pred, target, dim=-1) * weight).sum() / denom
+    return l2_weight * l2, -cos_weight * cos
+
+
+class SemanticLoss(torch.nn.Module):
+    """`semantic_loss_terms` as a module returning one [2] tensor: the unit captured as a CUDA graph
+    (its parameters are the field's)."""
+
+    def __init__(self, psi: torch.nn.Module, l2_weight: float, cos_weight: float):
+        super().__init__()
+        self.psi, self.l2_weight, self.cos_weight = psi, l2_weight, cos_weight
+
+    def forward(self, points: Tensor, target: Tensor, weight: Tensor) -> Tensor:
+        """points [P, 3], target [P, D], weight [P] -> [2] (γ·l2, −β·cos)"""
+        return torch.stack(semantic_loss_terms(self.psi, points, target, weight, self.l2_weight, self.cos_weight))
 
 
 @contextlib.contextmanager
@@ -91,6 +156,14 @@ class SemanticSplatfactoModelConfig(SplatfactoModelConfig):
     """Apply the semantic loss every this many steps (>1 trades field fitting for speed)."""
     semantic_moves_geometry: bool = False
     """Let the semantic loss's gradient reach the Gaussians through the back-projected depth."""
+    field_implementation: str = "auto"
+    """Semantic field: 'auto' (tinycudann when importable on CUDA, else 'torch'), 'tcnn', 'torch' (our
+    vectorised hash grid) or 'nerfstudio' (nerfstudio's torch hash grid, slower; same state dict as 'torch')."""
+    semantic_cuda_graph: bool = False
+    """On CUDA, replay the semantic field and loss (forward and backward) as CUDA graphs when the loss
+    does not move the geometry: the same arithmetic in two launches instead of dozens. Falls back to
+    eager if capture fails. Off by default until it has been checked and timed on a GPU
+    (tests/test_gpu_parity.py, scripts/device_semantic_speed.sh)."""
     hash_levels: int = 16
     """Hash-grid levels."""
     hash_min_res: int = 16
@@ -142,6 +215,7 @@ class SemanticSplatfactoModel(SplatfactoModel):
             self.scene_box.aabb, dim, num_levels=c.hash_levels, min_res=c.hash_min_res,
             max_res=c.hash_max_res, log2_hashmap_size=c.hash_log2_size,
             features_per_level=c.hash_features_per_level, hidden_dim=c.mlp_hidden_dim, num_layers=c.mlp_layers,
+            implementation=c.field_implementation,
         ).to(self.means.device)
 
     # --- parameters and checkpoints -------------------------------------------------------------
@@ -230,7 +304,8 @@ class SemanticSplatfactoModel(SplatfactoModel):
 
         scale = self._get_downscale_factor()
         camera.rescale_output_resolution(1 / scale)
-        viewmat = viewmats_from_nerfstudio(c2w_gl)
+        c2w_cv = c2w_opencv_from_nerfstudio(c2w_gl)
+        viewmat = rigid_inverse(c2w_cv)
         K = camera.get_intrinsics_matrices().to(self.device)
         W, H = int(camera.width.item()), int(camera.height.item())
         self.last_size = (H, W)
@@ -267,7 +342,7 @@ class SemanticSplatfactoModel(SplatfactoModel):
             "accumulation": alpha.squeeze(0),
             "background": background,
             "expected_depth": out.depth.squeeze(0),
-            "c2w_opencv": torch.linalg.inv(viewmat[0]),
+            "c2w_opencv": c2w_cv[0],
             "K": K[0],
         }
         if extra is not None:
@@ -347,42 +422,92 @@ class SemanticSplatfactoModel(SplatfactoModel):
     # --- semantic loss --------------------------------------------------------------------------
 
     def _semantic_samples(self, outputs: Dict[str, Tensor], batch: Dict, n: int, generator=None):
-        """Back-projected points of confidently covered pixels, and the target features there.
+        """n back-projected pixels, drawn uniformly without replacement among the confidently covered
+        ones (accumulated opacity above `semantic_min_alpha`), and the target features there.
 
-        -> (points [P, 3] world, targets [P, D] unit length) or None when nothing qualifies.
+        Fixed size and free of host syncs: every pixel gets a key uniform in [0, 1), plus 1 where it
+        is covered; the n largest keys are n covered pixels in random order when there are that many,
+        else every covered pixel and some uncovered ones, which get weight 0 (and depth 0, so that
+        their points stay finite).
+
+        -> (points [n, 3] world, targets [n, D] unit length, weights [n] 1 for covered pixels and
+        0 for the rest), or None when the batch has no features. n is capped at the pixel count.
         """
-        from siren_ns.semantics.cache import sample_features
-
         fmap = batch.get("semantic_features")
         if fmap is None:
             return None
         alpha = outputs["accumulation"][..., 0]
         H, W = alpha.shape
-        cand = (alpha.detach() > self.config.semantic_min_alpha).flatten().nonzero().squeeze(-1)
-        if cand.numel() == 0:
-            return None
-        pick = cand[torch.randperm(cand.numel(), device=cand.device, generator=generator)[:n]]
-        u = (pick % W).to(alpha.dtype) + 0.5
-        v = torch.div(pick, W, rounding_mode="floor").to(alpha.dtype) + 0.5
-        z = outputs["expected_depth"].reshape(-1)[pick]
+        covered = (alpha.detach() > self.config.semantic_min_alpha).flatten()
+        key = torch.rand(H * W, device=alpha.device, generator=generator) + covered
+        top, pick = torch.topk(key, min(n, H * W), sorted=False)
+        valid = top >= 1
+        pix = self._pixel_table(H, W, alpha.device).index_select(0, pick)  # [n, 4]: u, v, grid x, grid y
+        z = torch.where(valid, outputs["expected_depth"].reshape(-1).index_select(0, pick), 0.0)
         K, c2w = outputs["K"], outputs["c2w_opencv"]
         if not self.config.semantic_moves_geometry:
             z, c2w = z.detach(), c2w.detach()
-        x_cam = torch.stack(((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)), -1) * z[:, None]
-        points = x_cam @ c2w[:3, :3].T + c2w[:3, 3]
-        targets = sample_features(fmap.to(self.device), torch.stack((u, v), -1), (W, H))
-        return points, targets
+        # x = z·R·K⁻¹[u, v, 1] + t, with K⁻¹[u, v, 1] = ((u − cx)/fx, (v − cy)/fy, 1) (a pinhole K).
+        xy = (pix[:, :2] - K[:2, 2]) / torch.diagonal(K)[:2]
+        rays = torch.addmm(c2w[:3, 2], xy, c2w[:3, :2].T)  # R·(x, y, 1)
+        points = torch.addcmul(c2w[:3, 3], rays, z[:, None])
+        targets = _normalized_grid_sample(fmap.to(alpha.device), pix[:, 2:4])
+        return points, targets, valid.to(alpha.dtype)
+
+    def _pixel_table(self, H: int, W: int, device) -> Tensor:
+        """[H·W, 4] per pixel, row-major: its centre (u, v) = (i + ½, j + ½) and grid_sample's
+        normalised coordinates of it, (2u/W − 1, 2v/H − 1). Cached per image size and device."""
+        cache = self.__dict__.setdefault("_pixel_tables", {})
+        key = (H, W, str(device))
+        if key not in cache:
+            v, u = torch.meshgrid(torch.arange(H, device=device, dtype=torch.float32) + 0.5,
+                                  torch.arange(W, device=device, dtype=torch.float32) + 0.5, indexing="ij")
+            u, v = u.flatten(), v.flatten()
+            cache[key] = torch.stack((u, v, u * (2.0 / W) - 1.0, v * (2.0 / H) - 1.0), -1)
+        return cache[key]
+
+    def _semantic_loss(self, points: Tensor, target: Tensor, weight: Tensor) -> Tuple[Tensor, Tensor]:
+        """(γ-weighted squared error, −β-weighted cosine), each a weighted mean over the samples.
+
+        On CUDA, when the loss does not reach the Gaussians, forward and backward replay CUDA graphs
+        (`semantic_cuda_graph`): one per sample shape, captured on first use."""
+        c = self.config
+        if c.semantic_cuda_graph and points.is_cuda and not c.semantic_moves_geometry and torch.is_grad_enabled():
+            graphed = self._graphed_semantic_loss(points, target)
+            if graphed is not None:
+                terms = graphed(points, target, weight).clone()  # the graph's output buffer is reused
+                return terms[0], terms[1]
+        return semantic_loss_terms(self.semantic_field, points, target, weight, c.semantic_l2_weight,
+                                   c.semantic_cos_weight)
+
+    def _graphed_semantic_loss(self, points: Tensor, target: Tensor):
+        """The CUDA-graphed `SemanticLoss` for these shapes, or None (eager) when capture failed
+        or four shapes are graphed already."""
+        graphs = self.__dict__.setdefault("_semantic_graphs", {})
+        key = (id(self.semantic_field), tuple(points.shape), tuple(target.shape))
+        if key in graphs:
+            return graphs[key]
+        if len(graphs) >= 4 or self.__dict__.get("_semantic_graph_failed"):
+            return None
+        module = SemanticLoss(self.semantic_field, self.config.semantic_l2_weight, self.config.semantic_cos_weight)
+        sample = (points.detach().clone(), target.detach().clone(), torch.ones_like(points[:, 0]))
+        try:
+            graphs[key] = torch.cuda.make_graphed_callables(module, sample)
+        except Exception as e:  # noqa: BLE001 - a capture failure must not stop training
+            from nerfstudio.utils.rich_utils import CONSOLE
+
+            CONSOLE.print(f"[bold yellow]semantic-splatfacto: CUDA graph capture failed ({type(e).__name__}: {e}); "
+                          "the semantic loss runs eagerly")
+            self.__dict__["_semantic_graph_failed"] = True
+            return None
+        return graphs[key]
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
         if self.semantic_field is not None and self.training and self.step % self.config.semantic_every == 0:
             samples = self._semantic_samples(outputs, batch, self.config.semantic_pixels)
             if samples is not None:
-                points, target = samples
-                pred = self.semantic_field(points)
-                loss_dict["semantic_l2"] = self.config.semantic_l2_weight * (pred - target).pow(2).sum(-1).mean()
-                loss_dict["semantic_cos"] = -self.config.semantic_cos_weight * torch.nn.functional.cosine_similarity(
-                    pred, target, dim=-1).mean()
+                loss_dict["semantic_l2"], loss_dict["semantic_cos"] = self._semantic_loss(*samples)
         return loss_dict
 
     @torch.no_grad()
@@ -394,9 +519,12 @@ class SemanticSplatfactoModel(SplatfactoModel):
         samples = self._semantic_samples(outputs, batch, n, generator=g)
         if samples is None:
             return None
-        points, target = samples
+        points, target, weight = samples
+        if weight.sum() == 0:
+            return None
         pred = self.semantic_field.query_chunked(points)
-        return torch.nn.functional.cosine_similarity(pred, target, dim=-1).mean().item()
+        cos = torch.nn.functional.cosine_similarity(pred, target, dim=-1)
+        return ((cos * weight).sum() / weight.sum()).item()
 
     def get_image_metrics_and_images(self, outputs, batch) -> Tuple[Dict[str, float], Dict[str, Tensor]]:
         gt = self.composite_with_background(self.get_gt_img(batch["image"]), outputs["background"])
