@@ -54,12 +54,12 @@ class RegistrationPair:
 
 def easy_suite(seed: int) -> PairConfig:
     """50 % overlap, 10 % floaters, crisp geometry, no repeated objects."""
-    return PairConfig(scene=SceneConfig(seed=seed, n_gaussians=40_000, n_objects=10), overlap=0.5, floaters=0.1, seed=seed)
+    return PairConfig(scene=SceneConfig(seed=seed, n_gaussians=20_000, n_objects=10), overlap=0.5, floaters=0.1, seed=seed)
 
 
 def hard_suite(seed: int) -> PairConfig:
     """25 % overlap, 30 % floaters, jittered positions, half the objects repeated, different densities."""
-    return PairConfig(scene=SceneConfig(seed=seed, n_gaussians=40_000, n_objects=10, n_repeated=5, feature_noise=0.35),
+    return PairConfig(scene=SceneConfig(seed=seed, n_gaussians=20_000, n_objects=10, n_repeated=5, feature_noise=0.35),
                       overlap=0.25, floaters=0.3, jitter=0.5, source_density=0.6, seed=seed)
 
 

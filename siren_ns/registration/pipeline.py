@@ -146,8 +146,8 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
         pr = polish_icp(source.means[cand_s], target.means[cand_t], T, ext_t, cfg.polish,
                         fs if with_f else None, ft if with_f else None)
         T = pr.T_target_source
-        stats.update(polish_accepted=pr.accepted, overlap_before_polish=pr.score_before,
-                       overlap_after_polish=pr.score_after)
+        stats.update(polish_accepted=pr.accepted, cost_before_polish=pr.score_before,
+                     cost_after_polish=pr.score_after)
         seconds["polish"] = time.perf_counter() - t3
 
     inl, cov, cov_frac = support(T, p, q, cfg.ransac.inlier_threshold * ext_t, cfg.ransac.coverage_voxel * ext_t)

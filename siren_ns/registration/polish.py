@@ -1,7 +1,7 @@
 """Geometric polish: robust scaled ICP on the Gaussian centres of the overlap, started from the coarse result.
 
 Coarse semantic matches are part-accurate; ICP makes the alignment point-accurate where the maps overlap.
-It is kept only if it does not make the alignment worse (`overlap_score`).
+It is kept only if it does not make the alignment worse (`alignment_cost`).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ class PolishConfig:
     """ICP iterations."""
     start_distance: float = 0.05
     """Pairs farther apart than this are ignored in the first iteration..."""
-    end_distance: float = 0.01
+    end_distance: float = 0.005
     """...shrinking geometrically to this by half-way, then kept."""
     use_features: bool = True
     """Weight each closest-point pair by the cosine of its two features (when both maps have features)."""
@@ -38,13 +38,14 @@ class PolishResult:
     """Whether the polished transform replaced the coarse one."""
     score_before: float
     score_after: float
-    """`overlap_score` of the coarse and the polished transform."""
+    """`alignment_cost` of the coarse and the polished transform (lower is better)."""
 
 
-def overlap_score(tree, source_points: Tensor, T: Sim3, distance: float) -> float:
-    """Fraction of source points that land within `distance` of a target point under T."""
+def alignment_cost(tree, source_points: Tensor, T: Sim3, distance: float) -> float:
+    """Mean over source points of min(d, distance)² / distance², d the distance to the nearest target point
+    under T: the robust objective ICP lowers; 1 where the maps do not overlap."""
     d, _ = tree.query(T.apply(source_points).numpy(), k=1, distance_upper_bound=distance)
-    return float((d < distance).mean())
+    return float((torch.from_numpy(d).clamp(max=distance) / distance).pow(2).mean())
 
 
 def polish_icp(source_points: Tensor, target_points: Tensor, T_init: Sim3, target_extent: float, cfg: PolishConfig,
@@ -74,7 +75,7 @@ def polish_icp(source_points: Tensor, target_points: Tensor, T_init: Sim3, targe
         if abs(step.s - 1) < 1e-7 and (step.R - torch.eye(3, dtype=torch.float64)).abs().max() < 1e-7 and \
                 step.t.norm() < 1e-6 * target_extent:
             break
-    before = overlap_score(tree, src, T_init, end)
-    after = overlap_score(tree, src, T, end)
-    accepted = after >= before
+    before = alignment_cost(tree, src, T_init, end)
+    after = alignment_cost(tree, src, T, end)
+    accepted = after <= before
     return PolishResult(T if accepted else T_init, accepted, before, after)
