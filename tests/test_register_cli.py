@@ -141,3 +141,22 @@ def test_command_is_installed_with_help():
     exe = [sys.executable, "-m", "siren_ns.cli.register", "--help"]
     res = subprocess.run(exe, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and "--output-dir" in res.stdout and "--coarse.covariance-weight" in res.stdout
+
+
+def test_nerfstudio_runs_as_inputs_report_data_frames_too(maps, tmp_path):
+    from siren_ns.io.run_writer import write_nerfstudio_run
+
+    _, pair = maps
+    a = write_nerfstudio_run(pair.target, tmp_path / "runs", "robot_a", n_views=2, width=64, height=48)
+    b = write_nerfstudio_run(pair.source, tmp_path / "runs", "robot_b", n_views=2, width=64, height=48)
+    T_model_data = Sim3.random(torch.Generator().manual_seed(9))  # as if b's dataparser had moved its data
+    M = torch.cat((T_model_data.R, (T_model_data.t / T_model_data.s)[:, None]), 1)
+    (b.parent / "dataparser_transforms.json").write_text(json.dumps({"transform": M.tolist(), "scale": T_model_data.s}))
+    (a.parent / "dataparser_transforms.json").write_text(json.dumps({"transform": torch.eye(4)[:3].tolist(), "scale": 1.0}))
+    doc = run(_cfg(tmp_path / "out", source=b.parent, target=a))
+    p = doc["pairs"][0]
+    T = Sim3.from_dict(p["T_target_source"])
+    T_data = Sim3.from_dict(p["T_target_source_data_frames"])
+    x = torch.randn(4, 3, dtype=torch.float64)
+    assert torch.allclose(T_data.apply(x), T.apply(T_model_data.apply(x)), atol=1e-6 * (1 + T.t.norm().item()))
+    assert rotation_error_deg(T.R, pair.T_target_source.R) < 1.0

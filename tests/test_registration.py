@@ -217,3 +217,14 @@ def test_fuse_moves_the_source_and_keeps_features():
     assert fused.features is not None and fused.features.shape[0] == len(fused)
     deduped, dropped = fuse(pair.target, pair.source, pair.T_target_source, FuseConfig(dedupe_radius=0.01))
     assert 0 < dropped < len(pair.source) and len(deduped) == len(fused) - dropped
+
+
+def test_fpfh_mixing_and_inflate_deflate_options():
+    pair = _small("easy", 3)
+    cfg = CoarseConfig()
+    cfg = dataclasses.replace(cfg, match=dataclasses.replace(cfg.match, fpfh_weight=0.5),
+                              extract=dataclasses.replace(cfg.extract, inflate_radius=0.01, deflate_neighbours=8))
+    res = register_pair(pair.source, pair.target, cfg)
+    re, te, _ = _errors(res, pair)
+    assert res.trusted and re < 1.0 and te < 1.0
+    assert "inflated" in res.rule and "outliers removed" in res.rule

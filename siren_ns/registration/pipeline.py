@@ -41,7 +41,7 @@ class CoarseConfig:
     """Scaled ICP on the Gaussian centres after the coarse solve."""
     min_inlier_fraction: float = 0.1
     """Fewer correspondences agreeing with the result than this fraction: not trusted (do the maps overlap?)."""
-    min_coverage_fraction: float = 0.2
+    min_coverage_fraction: float = 0.3
     """The agreeing correspondences' target points must occupy at least this fraction of the voxels that all
     matched target points occupy: support from one place (a repeated object) is not trusted."""
     min_coverage: int = 20
