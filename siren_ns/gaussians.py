@@ -123,6 +123,9 @@ class GaussianMap:
     def detach(self) -> "GaussianMap":
         return self._map(lambda t: t.detach())
 
+    def without_features(self) -> "GaussianMap":
+        return replace(self, features=None, encoder=None)
+
     def finite_mask(self) -> Tensor:
         """[N] bool: every parameter of the Gaussian is finite."""
         ok = torch.ones(len(self), dtype=torch.bool, device=self.device)

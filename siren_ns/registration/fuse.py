@@ -34,13 +34,8 @@ def fuse(target: GaussianMap, source: GaussianMap, T_target_source: Sim3, cfg: F
         moved = moved.select(keep)
     if (target.features is None) != (moved.features is None) or (
             target.features is not None and target.features.shape[1] != moved.features.shape[1]):
-        target, moved = _without_features(target), _without_features(moved)
+        target, moved = target.without_features(), moved.without_features()
     fused = GaussianMap.concat([target, moved])
     fused.extra = {"fused_from": [target.source, source.source]}
     return fused, dropped
 
-
-def _without_features(m: GaussianMap) -> GaussianMap:
-    from dataclasses import replace
-
-    return replace(m, features=None, encoder=None)

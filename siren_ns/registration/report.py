@@ -23,8 +23,8 @@ def overlap_pictures(target: GaussianMap, source: GaussianMap, T_target_source: 
     near = ((m >= lo_t) & (m <= hi_t)).all(-1)  # the moved source inside the target's box: the overlap
     region = moved.select(near) if near.sum() >= 100 else target
     cams = plan_views(region, n_views, 0, width, height, distance=0.8)
-    as_is = GaussianMap.concat([_plain(target), _plain(source)])
-    fused = GaussianMap.concat([_plain(target), _plain(moved)])
+    as_is = GaussianMap.concat([target.without_features(), source.without_features()])
+    fused = GaussianMap.concat([target.without_features(), moved.without_features()])
     files = []
     for label, gmap in (("target", target), ("before", as_is), ("after", fused)):
         with torch.no_grad():
@@ -33,12 +33,6 @@ def overlap_pictures(target: GaussianMap, source: GaussianMap, T_target_source: 
         save_png(folder / fname, torch.cat(list(rgb), dim=1))
         files.append(fname)
     return files
-
-
-def _plain(m: GaussianMap) -> GaussianMap:
-    from dataclasses import replace
-
-    return replace(m, features=None, encoder=None)
 
 
 def write_report(path: Path, title: str, pairs: list[dict], fused_info: dict) -> str:
