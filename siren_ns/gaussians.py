@@ -16,6 +16,19 @@ SH_REST_SIZES = {0: 0, 1: 3, 2: 8, 3: 15}
 """Higher-band SH coefficients per colour channel for each degree."""
 
 
+def robust_box(points: Tensor, percentile: float = 2.0) -> tuple[Tensor, Tensor]:
+    """Per-axis [percentile, 100 - percentile] box of points [N, 3], so that outliers (floaters) do not
+    inflate it. -> (lo [3], hi [3]) float64 on the CPU"""
+    m = torch.as_tensor(points).detach().to(torch.float64).cpu().reshape(-1, 3)
+    if len(m) == 0:
+        raise ValueError("robust_box of an empty point set")
+    q = torch.tensor([percentile / 100, 1 - percentile / 100], dtype=torch.float64)
+    if len(m) > 1_000_000:  # torch.quantile's input limit; a subsample is plenty for a box
+        m = m[torch.randperm(len(m), generator=torch.Generator().manual_seed(0))[:1_000_000]]
+    lo_hi = torch.quantile(m, q, dim=0)
+    return lo_hi[0], lo_hi[1]
+
+
 def sh_degree_of(num_rest: int) -> int:
     """SH degree of a [N, num_rest, 3] `sh_rest`; ValueError when it matches no degree."""
     for degree, k in SH_REST_SIZES.items():
@@ -169,18 +182,10 @@ class GaussianMap:
         )
 
     def robust_box(self, percentile: float = 2.0) -> tuple[Tensor, Tensor]:
-        """Per-axis [percentile, 100 - percentile] box of the means, so floaters do not inflate it.
-
-        -> (lo [3], hi [3])
-        """
+        """`robust_box` of the means. -> (lo [3], hi [3])"""
         if len(self) == 0:
             raise ValueError("robust_box of an empty map")
-        q = torch.tensor([percentile / 100, 1 - percentile / 100], dtype=torch.float64)
-        m = self.means.detach().to(torch.float64).cpu()
-        if len(m) > 1_000_000:  # torch.quantile's input limit; a subsample is plenty for a box
-            m = m[torch.randperm(len(m), generator=torch.Generator().manual_seed(0))[:1_000_000]]
-        lo_hi = torch.quantile(m, q, dim=0)
-        return lo_hi[0], lo_hi[1]
+        return robust_box(self.means, percentile)
 
     def robust_extent(self, percentile: float = 2.0) -> float:
         """Diagonal length of `robust_box`."""

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from siren_ns.gaussians import robust_box
 from siren_ns.geometry.sim3 import Sim3
 
 RANSAC_FPFH = "open3d-ransac-fpfh"
@@ -108,22 +109,6 @@ class BaselineResult:
 
 # ---------------------------------------------------------------------------------------------
 # Normalisation
-
-
-def robust_box(points, percentile: float = 2.0) -> tuple[Tensor, Tensor]:
-    """Per-axis [percentile, 100 - percentile] box of points [N, 3] -> (lo [3], hi [3]) float64.
-
-    The same computation as `GaussianMap.robust_box`, for bare point arrays.
-    """
-    m = torch.as_tensor(np.asarray(points) if not isinstance(points, Tensor) else points).detach()
-    m = m.to(torch.float64).cpu().reshape(-1, 3)
-    if len(m) == 0:
-        raise ValueError("robust_box of an empty point set")
-    q = torch.tensor([percentile / 100, 1 - percentile / 100], dtype=torch.float64)
-    if len(m) > 1_000_000:  # torch.quantile's input limit; a subsample is plenty for a box
-        m = m[torch.randperm(len(m), generator=torch.Generator().manual_seed(0))[:1_000_000]]
-    lo_hi = torch.quantile(m, q, dim=0)
-    return lo_hi[0], lo_hi[1]
 
 
 def normalising_transform(points, percentile: float = 2.0, extent: float | None = None) -> Sim3:

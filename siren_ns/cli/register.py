@@ -11,7 +11,6 @@ import os
 import shutil
 import time
 from dataclasses import dataclass, field, replace
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -27,7 +26,8 @@ from siren_ns.registration.frames import in_data_frames
 from siren_ns.registration.fuse import FuseConfig, fuse
 from siren_ns.registration.lift import LiftConfig, lift_features
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair
-from siren_ns.registration.report import overlap_pictures, write_report
+from siren_ns.registration.report import overlap_pictures, report_markdown
+from siren_ns.semantics.encoders import package_version
 
 
 class RegisterError(SystemExit):
@@ -75,13 +75,6 @@ class RegisterConfig:
     """How features are made for maps that have none."""
     fusion: FuseConfig = field(default_factory=FuseConfig)
     """How the registered maps are merged."""
-
-
-def _package_version() -> str:
-    try:
-        return version("siren-ns")
-    except PackageNotFoundError:
-        return "unknown"
 
 
 def _input_paths(cfg: RegisterConfig) -> list[Path]:
@@ -209,7 +202,7 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
             run_dir = config.parent
         fused_info = {"gaussians": len(fused), "config": str(config), "ply": str(out / "fused.ply")}
         doc = {
-            "siren_ns_version": _package_version(),
+            "siren_ns_version": package_version("siren-ns"),
             "method": "SIREN-R" if cfg.method == "r" else "SIREN-NR",
             "fine": False,
             "encoder": maps[0].encoder,
@@ -223,8 +216,7 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
         if len(pairs) == 1:
             doc["T_target_source"] = pairs[0]["T_target_source"]
         write_text_atomic(staging / "transform.json", json.dumps(doc, indent=2))
-        report = write_report(staging / "report.md", "SIREN registration", pairs, fused_info)
-        write_text_atomic(staging / "report.md", report)
+        write_text_atomic(staging / "report.md", report_markdown("SIREN registration", pairs, fused_info))
         for f in staging.iterdir():
             os.replace(f, out / f.name)
     except BaseException:

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from siren_ns.gaussians import GaussianMap
+from siren_ns.gaussians import GaussianMap, robust_box
 from siren_ns.registration.similarity import TopK, crowd
 
 
@@ -116,9 +116,9 @@ def select_gaussians(means_s: Tensor, means_t: Tensor, fs: Tensor, ft: Tensor, s
         rule = (f"automatic: best cross-map cosine above the median, then the {cfg.keep_fraction:.0%} least "
                 f"ambiguous (fewest partners within {cfg.crowd_margin} of the best)")
     if cfg.inflate_radius > 0:
-        ext = lambda m: (torch.quantile(m.double(), 0.98, 0) - torch.quantile(m.double(), 0.02, 0)).norm().item()
-        keep_s = _inflate(means_s, keep_s, cfg.inflate_radius * ext(means_s))
-        keep_t = _inflate(means_t, keep_t, cfg.inflate_radius * ext(means_t))
+        for_s, for_t = robust_box(means_s), robust_box(means_t)
+        keep_s = _inflate(means_s, keep_s, cfg.inflate_radius * (for_s[1] - for_s[0]).norm().item())
+        keep_t = _inflate(means_t, keep_t, cfg.inflate_radius * (for_t[1] - for_t[0]).norm().item())
         rule += f"; inflated by {cfg.inflate_radius} of the extent"
     if cfg.deflate_neighbours > 0:
         keep_s = _deflate(means_s, keep_s, cfg.deflate_neighbours, cfg.deflate_std_ratio)

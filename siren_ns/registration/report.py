@@ -35,8 +35,8 @@ def overlap_pictures(target: GaussianMap, source: GaussianMap, T_target_source: 
     return files
 
 
-def write_report(path: Path, title: str, pairs: list[dict], fused_info: dict) -> str:
-    """Markdown text of the report (also written to `path` by the caller)."""
+def report_markdown(title: str, pairs: list[dict], fused_info: dict) -> str:
+    """Markdown text of the report; pictures are referenced by the file names in each pair's "pictures"."""
     lines = [f"# {title}", ""]
     for p in pairs:
         lines += [f"## {Path(p['source']).name} → {Path(p['target']).name}", ""]
