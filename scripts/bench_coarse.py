@@ -2,7 +2,10 @@
 """Coarse registration benchmark: SIREN-NR / SIREN-R (with and without the polish) against Open3D, in one run.
 
 For each suite (`siren_ns.bench.pairs.SUITES`: easy, hard) and seed, one synthetic map pair is made with a
-known T_target_source; every method registers the source map into the target map from scratch.
+known T_target_source; every method registers the source map into the target map from scratch. A suite named
+`<suite>-plain` is the same pair with its feature columns dropped, as a plain 3DGS .ply from another trainer
+would be: our semantic and auto routes then lift xfeat features from rendered views first (the lifting time
+is reported apart), the geometric route and Open3D use the geometry alone.
 
     .venv/bin/python scripts/bench_coarse.py --seeds 20 --json bench_out/coarse.json --markdown bench_out/coarse.md
     .venv/bin/python scripts/bench_coarse.py --seeds 2 --methods SIREN-R open3d-classical-pipeline
@@ -46,14 +49,18 @@ from siren_ns.io.atomic import write_text_atomic
 from siren_ns.registration.pipeline import CoarseConfig, register_pair
 from siren_ns.registration.polish import PolishConfig
 
+_NO_POLISH = PolishConfig(enabled=False)
 OURS: dict[str, CoarseConfig] = {
-    "SIREN-NR": CoarseConfig(method="nr", polish=PolishConfig(enabled=False)),
-    "SIREN-NR+polish": CoarseConfig(method="nr", polish=PolishConfig(enabled=True)),
-    "SIREN-R": CoarseConfig(method="r", polish=PolishConfig(enabled=False)),
-    "SIREN-R+polish": CoarseConfig(method="r", polish=PolishConfig(enabled=True)),
-    "SIREN-R+polish+cov": CoarseConfig(method="r", polish=PolishConfig(enabled=True), covariance_weight=1.0),
+    "SIREN-NR": CoarseConfig(route="semantic", method="nr", polish=_NO_POLISH),
+    "SIREN-NR+polish": CoarseConfig(route="semantic", method="nr"),
+    "SIREN-R": CoarseConfig(route="semantic", method="r", polish=_NO_POLISH),
+    "SIREN-R+polish": CoarseConfig(route="semantic", method="r"),
+    "SIREN-R+polish+cov": CoarseConfig(route="semantic", method="r", covariance_weight=1.0),
+    "geometric": CoarseConfig(route="geometric"),
+    "auto (default)": CoarseConfig(),
 }
-REFUSAL_METHOD = "SIREN-R+polish"
+REFUSAL_METHOD = "auto (default)"
+PLAIN = "-plain"
 # The Open3D method names, kept here as plain strings so that `--help` works without importing open3d.
 OPEN3D_BASE = ("open3d-ransac-fpfh", "open3d-fgr", "open3d-icp-point-to-plane", "open3d-colored-icp",
                "open3d-classical-pipeline")
@@ -122,6 +129,15 @@ def failed_row(error: str, seconds: float) -> dict:
             "success": False, "seconds": seconds, "error": error}
 
 
+def lifted_pair(pair):
+    """The plain pair with xfeat features lifted onto both maps from rendered views. -> (pair, seconds)"""
+    from siren_ns.registration.lift import LiftConfig, lift_features
+
+    t0 = time.perf_counter()
+    maps = [lift_features(m, LiftConfig()) for m in (pair.source, pair.target)]
+    return dataclasses.replace(pair, source=maps[0], target=maps[1]), time.perf_counter() - t0
+
+
 def run_ours(name: str, pair, seed: int) -> dict:
     cfg = dataclasses.replace(OURS[name], seed=seed)
     t0 = time.perf_counter()
@@ -135,7 +151,8 @@ def run_ours(name: str, pair, seed: int) -> dict:
     row.update(seconds=res.seconds.get("total", time.perf_counter() - t0), error=None, trusted=bool(res.trusted),
                reason=res.reason, rule=res.rule, stage_seconds=res.seconds, counts=res.counts,
                support={k: (float(v) if isinstance(v, (int, float, bool)) else v) for k, v in res.support.items()},
-               s_est=res.T_target_source.s)
+               s_est=res.T_target_source.s, route=res.route,
+               routes={n: {"trusted": r["trusted"], "support": r["support"]} for n, r in res.routes.items()})
     return row
 
 
@@ -181,12 +198,16 @@ def run_baselines(names: list[str], pair, seed: int, cap: int) -> dict[str, dict
 
 
 def make_pair(suite: str, seed: int, n_gaussians: int | None, overlap: float | None = None):
-    cfg = SUITES[suite](seed)
+    plain = suite.endswith(PLAIN)
+    cfg = SUITES[suite.removesuffix(PLAIN)](seed)
     if n_gaussians is not None:
         cfg = dataclasses.replace(cfg, scene=dataclasses.replace(cfg.scene, n_gaussians=n_gaussians))
     if overlap is not None:
         cfg = dataclasses.replace(cfg, overlap=overlap)
-    return make_registration_pair(cfg), cfg
+    pair = make_registration_pair(cfg)
+    if plain:
+        pair = dataclasses.replace(pair, source=pair.source.without_features(), target=pair.target.without_features())
+    return pair, cfg
 
 
 # ---------------------------------------------------------------------------------------------
@@ -252,7 +273,8 @@ def header(info: dict, args, seeds: list[int], methods: list[str]) -> str:
         f"Metrics: RE geodesic rotation error; TE RMS over the source's overlap Gaussians of ‖T̂x − Tx‖ / target "
         f"robust extent; SE |ŝ/s − 1|; success = RE < {RE_MAX_DEG:g}° and TE < {TE_MAX_PCT:g} %; medians over all "
         f"runs, a failed run (error/refusal) counted as ∞; time = wall time of the method (ours: "
-        f"`seconds['total']`); trusted = ours' own support check; false accepts = trusted but not a success.",
+        f"`seconds['total']`, lifting excluded); trusted = ours' own trust decision (correspondence support and "
+        f"depth agreement); false accepts = trusted but not a success.",
     ])
 
 
@@ -288,7 +310,7 @@ def _json_safe(x):
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    p.add_argument("--suites", nargs="+", default=list(SUITES), choices=list(SUITES))
+    p.add_argument("--suites", nargs="+", default=list(SUITES), choices=list(SUITES) + [s + PLAIN for s in SUITES])
     p.add_argument("--seeds", type=int, default=20, help="number of seeds per suite")
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--methods", nargs="+", default=list(ALL_METHODS), choices=list(ALL_METHODS), metavar="METHOD",
@@ -369,8 +391,17 @@ def main(argv=None) -> dict:
             print(f"[{suite} seed {seed:2d}] pair: source {len(pair.source)} Gaussians "
                   f"({int(pair.source_in_overlap.sum())} in overlap), target {len(pair.target)}, true scale "
                   f"{pair.T_target_source.s:.3f} ({time.perf_counter() - t0:.1f}s)", flush=True)
+            lifted = None
             for m in ours:
-                row = run_ours(m, pair, seed)
+                run_on, lift_s = pair, None
+                if suite.endswith(PLAIN) and OURS[m].route != "geometric":
+                    if lifted is None:
+                        lifted = lifted_pair(pair)
+                        print(f"[{suite} seed {seed:2d}] lifted xfeat features onto both maps in {lifted[1]:.1f}s",
+                              flush=True)
+                    run_on, lift_s = lifted
+                row = run_ours(m, run_on, seed)
+                row["lift_seconds"] = lift_s
                 rows.append({"suite": suite, "seed": seed, "method": m, **row})
                 log(suite, seed, m, row)
             if o3d_names:
@@ -386,6 +417,8 @@ def main(argv=None) -> dict:
         for seed in seeds[:n_ref]:
             try:
                 pair, _ = make_pair(suite, seed, args.n_gaussians, overlap=0.0)
+                if suite.endswith(PLAIN):
+                    pair = lifted_pair(pair)[0]
                 row = run_ours(REFUSAL_METHOD, pair, seed)
             except Exception as exc:  # noqa: BLE001
                 row = failed_row(f"scene generation: {type(exc).__name__}: {exc}", 0.0)

@@ -47,6 +47,8 @@ def test_two_maps_register_fuse_and_write_everything(maps, tmp_path):
     out = tmp_path / "out"
     saved = json.loads((out / "transform.json").read_text())
     assert saved["pairs"][0]["trusted"] and saved["method"] == "SIREN-R" and saved["encoder"] == "synthetic"
+    assert saved["pairs"][0]["route"] in saved["pairs"][0]["routes"]
+    assert saved["pairs"][0]["support"]["depth_agreement"] > 0.5
     T = Sim3.from_dict(saved["T_target_source"])
     assert rotation_error_deg(T.R, pair.T_target_source.R) < 1.0
     assert torch.allclose(torch.tensor(saved["T_target_source"]["matrix"], dtype=torch.float64), T.matrix())
@@ -141,6 +143,7 @@ def test_command_is_installed_with_help():
     exe = [sys.executable, "-m", "siren_ns.cli.register", "--help"]
     res = subprocess.run(exe, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and "--output-dir" in res.stdout and "--coarse.covariance-weight" in res.stdout
+    assert "--coarse.route" in res.stdout and "--drop-invalid" in res.stdout
 
 
 def test_nerfstudio_runs_as_inputs_report_data_frames_too(maps, tmp_path):
@@ -160,3 +163,54 @@ def test_nerfstudio_runs_as_inputs_report_data_frames_too(maps, tmp_path):
     x = torch.randn(4, 3, dtype=torch.float64)
     assert torch.allclose(T_data.apply(x), T.apply(T_model_data.apply(x)), atol=1e-6 * (1 + T.t.norm().item()))
     assert rotation_error_deg(T.R, pair.T_target_source.R) < 1.0
+
+
+def _degenerate_inputs(pair, tmp_path):
+    """Inputs that once ended in tracebacks deep inside: each must end in a one-line refusal (or a result)."""
+    one = pair.target.select(torch.tensor([0]))
+    point = dataclasses.replace(pair.target.select(torch.arange(50)), means=torch.zeros(50, 3))
+    faint = dataclasses.replace(pair.target, opacity_logits=torch.full_like(pair.target.opacity_logits, -6.0))
+    same = dataclasses.replace(pair.target, features=torch.ones_like(pair.target.features))
+    flat_means = pair.target.means.clone()
+    flat_means[:, 2] = 0.0
+    coplanar = dataclasses.replace(pair.target, means=flat_means)
+    cases = {"one.ply": one, "point.ply": point, "faint.ply": faint, "same.ply": same, "coplanar.ply": coplanar}
+    for name, m in cases.items():
+        write_ply(m, tmp_path / name)
+    return cases
+
+
+def test_degenerate_maps_end_in_a_one_line_refusal(tmp_path):
+    pair = _pair(seed=2, n=3000)
+    _degenerate_inputs(pair, tmp_path)
+    write_ply(pair.target, tmp_path / "a.ply")
+    for name, pattern in (("one.ply", "1 usable Gaussian"), ("point.ply", "at one point"),
+                          ("faint.ply", "opacity")):
+        with pytest.raises(RegisterError, match=pattern) as e:
+            run(_cfg(tmp_path / "out", source=tmp_path / name, target=tmp_path / "a.ply"))
+        assert "\n" not in str(e.value.code)
+    for name in ("same.ply", "coplanar.ply"):  # no useful features / a flat map: a result or a refusal
+        try:
+            run(_cfg(tmp_path / "out", source=tmp_path / name, target=tmp_path / "a.ply"))
+        except RegisterError as e:
+            assert "\n" not in str(e.code)
+
+
+def test_command_line_refusals_exit_1_without_a_traceback(maps, tmp_path):
+    root, pair = maps
+    _degenerate_inputs(pair, tmp_path)
+    exe = [sys.executable, "-m", "siren_ns.cli.register", "--source", str(tmp_path / "one.ply"),
+           "--target", str(root / "a.ply"), "--output-dir", str(tmp_path / "out")]
+    res = subprocess.run(exe, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 1 and "Traceback" not in res.stderr and "one.ply" in res.stderr
+
+
+def test_drop_invalid_drops_nan_gaussians(maps, tmp_path):
+    root, pair = maps
+    bad = pair.source.means.clone()
+    bad[:5] = float("nan")
+    write_ply(dataclasses.replace(pair.source, means=bad), tmp_path / "nan.ply")
+    with pytest.raises(RegisterError, match="--drop-invalid"):
+        run(_cfg(tmp_path / "out", source=tmp_path / "nan.ply", target=root / "a.ply"))
+    doc = run(_cfg(tmp_path / "out", source=tmp_path / "nan.ply", target=root / "a.ply", drop_invalid=True))
+    assert doc["pairs"][0]["trusted"] and doc["fused"]["gaussians"] == len(pair.target) + len(pair.source) - 5

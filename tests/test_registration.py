@@ -202,10 +202,72 @@ def test_disjoint_maps_are_not_trusted():
     assert "overlap" in res.reason or "local" in res.reason
 
 
-def test_maps_without_features_are_refused():
+def test_maps_without_features_are_refused_by_the_semantic_route():
     pair = _small("easy", 0)
     with pytest.raises(RegistrationError, match="no per-Gaussian features"):
-        register_pair(dataclasses.replace(pair.source, features=None), pair.target, CoarseConfig())
+        register_pair(dataclasses.replace(pair.source, features=None), pair.target, CoarseConfig(route="semantic"))
+
+
+def test_geometric_route_registers_plain_maps_and_auto_falls_back_to_it():
+    pair = _small("easy", 0)
+    plain_s, plain_t = pair.source.without_features(), pair.target.without_features()
+    res = register_pair(plain_s, plain_t, CoarseConfig())
+    re, te, se = _errors(res, pair)
+    assert res.route == "geometric" and set(res.routes) == {"geometric"}
+    assert re < 1.0 and te < 1.0 and se < 2.0, (res.reason, re, te, se)
+    # FPFH matches land all over the target, so their coverage fraction is lower than semantic matches' at the
+    # same result: this one is right, and trusted or refused only by the coverage check.
+    assert res.trusted or "cover" in res.reason, res.reason
+    assert res.routes["geometric"]["counts"]["flat_normals"]["target"] > 0.5  # the generator's Gaussians are discs
+
+
+def test_auto_route_tries_every_route_and_reports_each():
+    pair = _small("easy", 1)
+    res = register_pair(pair.source, pair.target, CoarseConfig())
+    assert {"semantic", "geometric"} <= set(res.routes)
+    assert res.trusted and res.routes[res.route]["trusted"]
+    for r in res.routes.values():
+        assert {"inlier_fraction", "coverage_fraction"} <= set(r["support"])
+        assert not r["trusted"] or r["support"]["depth_agreement"] >= CoarseConfig().verify.min_agreement
+    assert _errors(res, pair)[0] < 1.0
+
+
+def test_identical_features_fall_back_to_geometry_or_refuse_with_a_reason():
+    pair = _small("easy", 2)
+    same = lambda m: dataclasses.replace(m, features=torch.ones_like(m.features))  # noqa: E731
+    with pytest.raises(RegistrationError, match="all identical"):
+        register_pair(same(pair.source), same(pair.target), CoarseConfig(route="semantic"))
+    res = register_pair(same(pair.source), same(pair.target), CoarseConfig())
+    assert res.route == "geometric" and "all identical" in res.routes["semantic"]["reason"]
+
+
+def test_ransac_returns_none_when_every_minimal_set_is_degenerate():
+    line = torch.linspace(0, 1, 200, dtype=torch.float64)[:, None] * torch.tensor([[1.0, 2.0, 3.0]], dtype=torch.float64)
+    assert ransac_sim3(line, 2 * line, torch.ones(200), 3.0, 3.0, RansacConfig(), torch.Generator()) is None
+    pts = torch.randn(200, 3, dtype=torch.float64)
+    assert ransac_sim3(pts, pts, torch.zeros(200), 3.0, 3.0, RansacConfig(), torch.Generator()) is None
+
+
+@pytest.mark.parametrize("suite,seed", [("easy", 0), ("hard", 1)])
+def test_depth_agreement_separates_the_truth_from_wrong_transforms(suite, seed):
+    from siren_ns.registration.verify import VerifyConfig, depth_agreement
+    from siren_ns.render.view_planning import principal_frame
+
+    pair = _small(suite, seed)
+    T, ext = pair.T_target_source, pair.target.robust_extent()
+    focus = T.apply(pair.source.means[pair.source_in_overlap].double())
+    cfg = VerifyConfig()
+    truth = depth_agreement(pair.source, pair.target, T, focus, cfg, ext)
+    assert truth.pixels > 1000 and truth.agreement > cfg.min_agreement + 0.1, truth
+    c = focus.mean(0)
+    _, axes, _, _ = principal_frame(focus)
+    for k in range(3):  # 30° about each principal axis of the overlap, the least-spread one (a floor's normal) too
+        R = torch.from_numpy(Rotation.from_rotvec(math.radians(30) * axes[:, k].numpy()).as_matrix())
+        wrong = Sim3(1.0, R, c - R @ c) @ T
+        assert depth_agreement(pair.source, pair.target, wrong, focus, cfg, ext).agreement < cfg.min_agreement
+    for d in torch.eye(3, dtype=torch.float64):  # 5 % of the extent along each axis
+        shifted = Sim3(1.0, torch.eye(3, dtype=torch.float64), 0.05 * ext * d) @ T
+        assert depth_agreement(pair.source, pair.target, shifted, focus, cfg, ext).agreement < cfg.min_agreement
 
 
 def test_fuse_moves_the_source_and_keeps_features():
@@ -221,10 +283,18 @@ def test_fuse_moves_the_source_and_keeps_features():
 
 def test_fpfh_mixing_and_inflate_deflate_options():
     pair = _small("easy", 3)
-    cfg = CoarseConfig()
+    cfg = CoarseConfig(route="semantic")
     cfg = dataclasses.replace(cfg, match=dataclasses.replace(cfg.match, fpfh_weight=0.5),
                               extract=dataclasses.replace(cfg.extract, inflate_radius=0.01, deflate_neighbours=8))
     res = register_pair(pair.source, pair.target, cfg)
     re, te, _ = _errors(res, pair)
     assert res.trusted and re < 1.0 and te < 1.0
     assert "inflated" in res.rule and "outliers removed" in res.rule
+
+
+def test_pooled_correspondences_are_tried_when_no_route_is_trusted_alone():
+    pair = _small("easy", 4)
+    res = register_pair(pair.source, pair.target, CoarseConfig(min_inlier_fraction=0.99))
+    assert set(res.routes) == {"semantic", "geometric", "union"} and not res.trusted
+    assert res.routes["union"]["counts"]["matched_pairs"] == (res.routes["semantic"]["counts"]["matched_pairs"]
+                                                               + res.routes["geometric"]["counts"]["matched_pairs"])

@@ -205,8 +205,10 @@ def test_transformed_map_renders_identically_from_transformed_cameras():
     cams_moved = type(cams)(T.apply_to_poses(cams.c2w.double()).float(), cams.K, cams.width, cams.height)
     a = render_map(gmap, cams).rgb
     b = render_map(moved, cams_moved).rgb
-    # float32 round-off can flip a pair across the 1/255 alpha cut-off: allow that much at a pixel.
-    assert (a - b).abs().mean() < 1e-4 and (a - b).abs().max() < 1e-2
+    # float32 round-off (which differs between CPUs) can flip a pair across the 1/255 alpha cut-off or the
+    # transmittance stop: bound how many pixels that may change, not how much one of them changes.
+    diff = (a - b).abs().amax(-1)
+    assert diff.mean() < 1e-4 and (diff > 1e-3).float().mean() < 0.005
     # Without rotating the SH bands, the images differ: the test can fail.
     wrong = type(moved)(**{**moved.__dict__, "sh_rest": gmap.sh_rest})
     assert (render_map(wrong, cams_moved).rgb - a).abs().mean() > 1e-2

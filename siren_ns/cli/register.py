@@ -25,7 +25,7 @@ from siren_ns.io.run_writer import write_nerfstudio_run
 from siren_ns.registration.frames import in_data_frames
 from siren_ns.registration.fuse import FuseConfig, fuse
 from siren_ns.registration.lift import LiftConfig, lift_features
-from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair
+from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair, unusable_reason
 from siren_ns.registration.report import overlap_pictures, report_markdown
 from siren_ns.semantics.encoders import package_version
 
@@ -60,7 +60,9 @@ class RegisterConfig:
     device: str = "cpu"
     """Device for rendering and encoding views when features must be lifted (cpu, cuda)."""
     force: bool = False
-    """Fuse and write even when the support is below the thresholds."""
+    """Fuse and write even when the result is not trusted (support or depth agreement below the thresholds)."""
+    drop_invalid: bool = False
+    """Drop Gaussians with NaN/inf parameters from the inputs instead of refusing them."""
     experiment: str = "fused"
     """Experiment name of the fused nerfstudio run."""
     dataset_views: int = 24
@@ -145,12 +147,16 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
     for p in paths:
         try:
             with console.status(f"reading {p}"):
-                maps.append(read_map(p))
+                maps.append(read_map(p, drop_invalid=cfg.drop_invalid))
         except MapReadError as e:
             raise RegisterError(str(e)) from None
+        why = unusable_reason(maps[-1])
+        if why:
+            raise RegisterError(f"{p}: the map {why}; nothing was written")
         console.print(f"read {p}: {len(maps[-1]):,} Gaussians"
                       + (f", '{maps[-1].encoder}' features" if maps[-1].features is not None else ", no features"))
-    maps = _with_features(maps, cfg, console)
+    if cfg.coarse.route != "geometric":
+        maps = _with_features(maps, cfg, console)
     coarse = replace(cfg.coarse, method=cfg.method, seed=cfg.seed,
                      extract=replace(cfg.coarse.extract, queries=tuple(cfg.queries)))
     relevancy = _relevancy_fn(maps[0].encoder, cfg.queries) if cfg.queries else None
@@ -163,9 +169,16 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
                                     relevancy)
             except RegistrationError as e:
                 raise RegisterError(f"{path} → {paths[0]}: {e}; nothing was written") from None
-        console.print(f"{path.name} → {paths[0].name}: scale {res.T_target_source.s:.4g}, "
-                      f"{res.counts['inlier_pairs']:,} of {res.counts['matched_pairs']:,} pairs agree "
-                      f"({res.support['inlier_fraction']:.1%}), {res.seconds['total']:.1f} s")
+        for name, r in res.routes.items():
+            sup = r["support"]
+            line = f"  {name} route: " + ("trusted" if r["trusted"] else "not trusted")
+            if "inlier_fraction" in sup:
+                line += f", {sup['inlier_fraction']:.1%} of pairs agree, coverage {sup['coverage_fraction']:.0%}"
+            if sup.get("depth_pixels"):
+                line += f", depth agreement {sup['depth_agreement']:.0%} of {sup['depth_pixels']:,} pixels"
+            console.print(line + ("" if r["trusted"] else f" ({r['reason']})"))
+        console.print(f"{path.name} → {paths[0].name}: the {res.route} route wins, scale {res.T_target_source.s:.4g}, "
+                      f"{res.seconds['total']:.1f} s")
         if not res.trusted and not cfg.force:
             raise RegisterError(f"{path} → {paths[0]}: not trusted: {res.reason}. Nothing was written "
                                 f"(--force writes it anyway)")
@@ -192,8 +205,9 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
                     "source": str(path), "target": str(paths[0]),
                     "T_target_source": res.T_target_source.to_dict(),
                     "T_target_source_data_frames": None if T_data is None else T_data.to_dict(),
-                    "trusted": res.trusted, "reason": res.reason, "rule": res.rule,
-                    "counts": res.counts, "support": res.support, "seconds": res.seconds, "pictures": pics,
+                    "trusted": res.trusted, "reason": res.reason, "route": res.route, "rule": res.rule,
+                    "counts": res.counts, "support": res.support, "routes": res.routes, "seconds": res.seconds,
+                    "pictures": pics,
                 })
         with console.status("writing the fused map (.ply and nerfstudio run)"):
             write_ply(fused, staging / "fused.ply")

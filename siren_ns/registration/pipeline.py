@@ -1,21 +1,29 @@
-"""Coarse registration of one map pair: extract → match → closed form (in RANSAC or not) → polish."""
+"""Coarse registration of one map pair: correspondences (semantic, geometric or both) → closed form (in RANSAC
+or not) → polish → the trust decision, which the routes' results compete under."""
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Literal
 
 import torch
+from torch import Tensor
 
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration.closed_form import covariance_factors, resolve_axis_labels, solve_sim3
 from siren_ns.registration.extract import ExtractConfig, prefilter, select_gaussians
+from siren_ns.registration.geometric import GeometricConfig, describe
 from siren_ns.registration.match import MatchConfig, fpfh_descriptors, match
 from siren_ns.registration.polish import PolishConfig, polish_icp
 from siren_ns.registration.ransac import RansacConfig, ransac_sim3, support
 from siren_ns.registration.similarity import mutual_top_k, normalise_features
+from siren_ns.registration.verify import VerifyConfig, depth_agreement
+
+MIN_GAUSSIANS = 10
+"""A map with fewer usable Gaussians than this cannot be registered."""
 
 
 class RegistrationError(Exception):
@@ -24,23 +32,32 @@ class RegistrationError(Exception):
 
 @dataclass
 class CoarseConfig:
-    """The coarse stage: semantic correspondences and the closed-form Sim(3)."""
+    """The coarse stage: correspondences, the closed-form Sim(3) and the trust decision."""
 
+    route: Literal["auto", "semantic", "geometric"] = "auto"
+    """Where correspondences come from: the maps' semantic features, FPFH descriptors of their geometry, or
+    (auto) both routes, each solved and checked, and their pooled correspondences when neither is trusted
+    alone; the best trusted result wins."""
     method: Literal["r", "nr"] = "r"
     """SIREN-R (closed form inside RANSAC) or SIREN-NR (closed form on all correspondences)."""
     extract: ExtractConfig = field(default_factory=ExtractConfig)
     """Which Gaussians take part (filters, text queries or the automatic rule)."""
     match: MatchConfig = field(default_factory=MatchConfig)
-    """How partners are drawn in feature space."""
+    """How partners are drawn in feature (or descriptor) space."""
+    geometric: GeometricConfig = field(default_factory=GeometricConfig)
+    """FPFH descriptors of the geometric route."""
     ransac: RansacConfig = field(default_factory=RansacConfig)
     """SIREN-R's hypothesise-and-verify loop; its inlier threshold and voxel also define the support figures."""
     covariance_weight: float = 0.0
-    """λ of the covariance term ‖s R Ȟp − Ȟq‖² in the final closed-form refit (0 = means only); Ȟp's axis
-    labels are resolved against the means-only rotation first."""
+    """λ of the covariance term ‖s R Ȟp − Ȟq‖² in the final closed-form refit of the semantic route (0 = means
+    only); Ȟp's axis labels are resolved against the means-only rotation first."""
     polish: PolishConfig = field(default_factory=PolishConfig)
     """Scaled ICP on the Gaussian centres after the coarse solve."""
-    min_inlier_fraction: float = 0.1
-    """Fewer correspondences agreeing with the result than this fraction: not trusted (do the maps overlap?)."""
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    """The check that does not depend on the matches: depth agreement of both maps rendered from shared views."""
+    min_inlier_fraction: float = 0.05
+    """Fewer correspondences agreeing with the result than this fraction: not trusted (do the maps overlap?).
+    FPFH correspondences of a correct result agree 8–12 % of the time on the generated suites."""
     min_coverage_fraction: float = 0.3
     """The agreeing correspondences' target points must occupy at least this fraction of the voxels that all
     matched target points occupy: support from one place (a repeated object) is not trusted."""
@@ -51,47 +68,78 @@ class CoarseConfig:
 
 
 @dataclass
+class RouteResult:
+    """One route's result and how well it is supported."""
+
+    route: str
+    T_target_source: Sim3 | None
+    """None when the route gave no transform (too few correspondences, only degenerate hypotheses)."""
+    trusted: bool
+    reason: str
+    counts: dict = field(default_factory=dict)
+    support: dict = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def summary(self) -> dict:
+        return {"trusted": self.trusted, "reason": self.reason, "counts": self.counts, "support": self.support,
+                "seconds": self.seconds,
+                "T_target_source": None if self.T_target_source is None else self.T_target_source.to_dict()}
+
+
+@dataclass
 class RegistrationResult:
     T_target_source: Sim3
     """Maps source model coordinates into the target's."""
     trusted: bool
-    """Support is above the thresholds."""
+    """Support and depth agreement are above the thresholds."""
     reason: str
     """Why it is (not) trusted, in words."""
     rule: str
     """The selection rule that chose the Gaussians."""
+    route: str = "semantic"
+    """The route whose result this is."""
+    routes: dict = field(default_factory=dict)
+    """Every route tried: its RouteResult.summary()."""
     counts: dict = field(default_factory=dict)
     support: dict = field(default_factory=dict)
     seconds: dict = field(default_factory=dict)
 
 
-def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
-                  progress: Callable[[str], None] = lambda stage: None, relevancy=None) -> RegistrationResult:
-    """T_target_source for two maps with per-Gaussian features (same encoder), no initial guess."""
-    for name, m in (("source", source), ("target", target)):
-        if m.features is None:
-            raise RegistrationError(f"the {name} map ({m.source}) has no per-Gaussian features")
-    if source.features.shape[1] != target.features.shape[1]:
-        raise RegistrationError(f"feature widths differ: source {source.features.shape[1]}, target "
-                                f"{target.features.shape[1]} (were both maps made with one encoder?)")
-    g = torch.Generator().manual_seed(cfg.seed)
-    seconds: dict[str, float] = {}
-    t0 = time.perf_counter()
-    source, target = source.to("cpu"), target.to("cpu")
+@dataclass
+class _Correspondences:
+    p: Tensor
+    """[E, 3] float64 source points."""
+    q: Tensor
+    """[E, 3] float64 target points."""
+    w: Tensor
+    """[E] weights."""
+    counts: dict
+    Hp: Tensor | None = None
+    """[E, 3, 3] covariance factors (semantic pairs of Gaussians only)."""
+    Hq: Tensor | None = None
 
-    progress("extracting feature-rich Gaussians")
-    cand_s, cand_t = prefilter(source, cfg.extract, g), prefilter(target, cfg.extract, g)
-    counts = {"gaussians": {"source": len(source), "target": len(target)},
-              "filtered": {"source": len(cand_s), "target": len(cand_t)}}
-    for name, idx in (("source", cand_s), ("target", cand_t)):
-        if len(idx) < 3:
-            raise RegistrationError(f"only {len(idx)} Gaussians of the {name} map pass the opacity and size filters")
-    ext_s, ext_t = source.robust_extent(), target.robust_extent()
+
+def unusable_reason(gmap: GaussianMap) -> str | None:
+    """Why a map cannot be registered at all (too few finite Gaussians, no spatial extent), or None."""
+    n = int(gmap.finite_mask().sum())
+    if n < MIN_GAUSSIANS:
+        return f"has {n} usable Gaussian{'s' if n != 1 else ''} (at least {MIN_GAUSSIANS} needed)"
+    ok = gmap.finite_mask()
+    lo, hi = GaussianMap.robust_box(gmap.select(ok))
+    if not (hi - lo).norm() > 0:
+        return "has all its Gaussians at one point"
+    return None
+
+
+def _semantic(source, target, cand_s, cand_t, cfg, g, relevancy) -> tuple[_Correspondences, Tensor, Tensor, str]:
+    """Semantic correspondences between the candidates. -> (pairs, unit features fs [n, D], ft [m, D], rule)"""
     fs, ft = normalise_features(source.features[cand_s], target.features[cand_t])
+    if fs.norm(dim=-1).max() < 0.5 or ft.norm(dim=-1).max() < 0.5:
+        raise RegistrationError("the maps' features are all identical: they carry nothing to match")
     if cfg.match.fpfh_weight > 0:
         a = cfg.match.fpfh_weight
-        hs = fpfh_descriptors(source.means[cand_s], cfg.match.fpfh_radius * ext_s)
-        ht = fpfh_descriptors(target.means[cand_t], cfg.match.fpfh_radius * ext_t)
+        hs = fpfh_descriptors(source.means[cand_s], cfg.match.fpfh_radius * source.robust_extent())
+        ht = fpfh_descriptors(target.means[cand_t], cfg.match.fpfh_radius * target.robust_extent())
         fs = torch.nn.functional.normalize(torch.cat((fs, a * hs), -1), dim=-1)
         ft = torch.nn.functional.normalize(torch.cat((ft, a * ht), -1), dim=-1)
     s_to_t, t_to_s = mutual_top_k(fs, ft, cfg.match.candidates)
@@ -103,65 +151,214 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
         rel = (relevancy(source.features[cand_s].float(), cfg.extract.queries),
                relevancy(target.features[cand_t].float(), cfg.extract.queries))
     sel = select_gaussians(source.means[cand_s], target.means[cand_t], fs, ft, s_to_t, t_to_s, cfg.extract, g, rel)
-    counts["selected"] = {"source": int(sel.source.sum()), "target": int(sel.target.sum())}
-    for name, n in counts["selected"].items():
-        if n < 3:
-            raise RegistrationError(f"only {n} Gaussians of the {name} map were selected ({sel.rule})")
-    seconds["extract"] = time.perf_counter() - t0
-
-    t1 = time.perf_counter()
-    progress("matching features")
+    counts = {"selected": {"source": int(sel.source.sum()), "target": int(sel.target.sum())}}
     m = match(s_to_t, t_to_s, sel.source, sel.target, cfg.match, g)
     counts["matched_pairs"] = len(m.source)
-    if len(m.source) < 3:
-        raise RegistrationError(f"only {len(m.source)} correspondences were found")
     si, ti = cand_s[m.source], cand_t[m.target]
-    p, q, w = source.means[si].double(), target.means[ti].double(), m.weight.double()
-    seconds["match"] = time.perf_counter() - t1
+    pairs = _Correspondences(source.means[si].double(), target.means[ti].double(), m.weight.double(), counts)
+    if cfg.covariance_weight > 0:
+        pairs.Hp = covariance_factors(source.quats[si], source.log_scales[si])
+        pairs.Hq = covariance_factors(target.quats[ti], target.log_scales[ti])
+    return pairs, fs, ft, sel.rule
 
-    t2 = time.perf_counter()
-    progress("solving the closed-form Sim(3)" + (" in RANSAC" if cfg.method == "r" else ""))
+
+def _geometric(source, target, cand_s, cand_t, cfg, g) -> _Correspondences:
+    """FPFH correspondences between the voxel-thinned candidate centres of both maps."""
+    gs = describe(source.means[cand_s], source.quats[cand_s], source.log_scales[cand_s], source.robust_extent(),
+                  cfg.geometric)
+    gt = describe(target.means[cand_t], target.quats[cand_t], target.log_scales[cand_t], target.robust_extent(),
+                  cfg.geometric)
+    fs, ft = normalise_features(gs.descriptors, gt.descriptors)
+    s_to_t, t_to_s = mutual_top_k(fs, ft, cfg.match.candidates)
+    no_queries = ExtractConfig(**{**cfg.extract.__dict__, "queries": ()})
+    sel = select_gaussians(gs.points, gt.points, fs, ft, s_to_t, t_to_s, no_queries, g)
+    m = match(s_to_t, t_to_s, sel.source, sel.target, cfg.match, g)
+    counts = {"points": {"source": len(gs.points), "target": len(gt.points)},
+              "flat_normals": {"source": gs.flat_normals, "target": gt.flat_normals},
+              "selected": {"source": int(sel.source.sum()), "target": int(sel.target.sum())},
+              "matched_pairs": len(m.source)}
+    return _Correspondences(gs.points[m.source], gt.points[m.target], m.weight.double(), counts)
+
+
+def _union(a: _Correspondences, b: _Correspondences) -> _Correspondences:
+    counts = {"matched_pairs": a.counts["matched_pairs"] + b.counts["matched_pairs"]}
+    return _Correspondences(torch.cat((a.p, b.p)), torch.cat((a.q, b.q)), torch.cat((a.w, b.w)), counts)
+
+
+def _valid(T: Sim3) -> bool:
+    return math.isfinite(T.s) and T.s > 0 and bool(torch.isfinite(T.R).all() and torch.isfinite(T.t).all())
+
+
+def _solve(pairs: _Correspondences, ext_s: float, ext_t: float, cfg: CoarseConfig, g: torch.Generator):
+    """-> (T or None, inlier mask [E], stats)"""
+    p, q, w = pairs.p, pairs.q, pairs.w
     stats: dict = {}
     if cfg.method == "r":
         rr = ransac_sim3(p, q, w, ext_s, ext_t, cfg.ransac, g)
-        inl = rr.inliers
-        T = rr.T_target_source
+        if rr is None:
+            return None, None, stats
+        T, inl = rr.T_target_source, rr.inliers
         stats["hypotheses"] = rr.hypotheses
     else:
         s, R, t = solve_sim3(p[None], q[None], w[None])
+        if not (torch.isfinite(s).all() and s[0] > 0):
+            return None, None, stats
         T = Sim3(float(s[0]), R[0], t[0])
         inl = (T.apply(p) - q).norm(dim=-1) < cfg.ransac.inlier_threshold * ext_t
-    if cfg.covariance_weight > 0 and inl.sum() >= 3:
-        Hp = covariance_factors(source.quats[si][inl], source.log_scales[si][inl])[None]
-        Hq = covariance_factors(target.quats[ti][inl], target.log_scales[ti][inl])[None]
-        Hp = resolve_axis_labels(Hp, Hq, T.R[None])
-        s, R, t = solve_sim3(p[inl][None], q[inl][None], w[inl][None], Hp, Hq, cfg.covariance_weight)
-        T = Sim3(float(s[0]), R[0], t[0])
-    seconds["coarse"] = time.perf_counter() - t2
+    if cfg.covariance_weight > 0 and pairs.Hp is not None and inl.sum() >= 3:
+        Hp = resolve_axis_labels(pairs.Hp[inl][None], pairs.Hq[inl][None], T.R[None])
+        s, R, t = solve_sim3(p[inl][None], q[inl][None], w[inl][None], Hp, pairs.Hq[inl][None], cfg.covariance_weight)
+        if torch.isfinite(s).all() and s[0] > 0:
+            T = Sim3(float(s[0]), R[0], t[0])
+    return T, inl, stats
 
+
+def _support_verdict(stats: dict, cfg: CoarseConfig) -> tuple[bool, str]:
+    if stats["inlier_fraction"] < cfg.min_inlier_fraction:
+        return False, (f"only {stats['inlier_fraction']:.1%} of the correspondences agree with the result (at least "
+                       f"{cfg.min_inlier_fraction:.0%} needed): do the maps overlap?")
+    cov, cov_frac = stats["coverage_voxels"], stats["coverage_fraction"]
+    if cov_frac < cfg.min_coverage_fraction or cov < cfg.min_coverage:
+        return False, (f"the agreeing correspondences cover {cov} voxels, {cov_frac:.0%} of those matched (at least "
+                       f"{cfg.min_coverage} and {cfg.min_coverage_fraction:.0%} needed): the support is too local "
+                       f"to trust (a repeated object?)")
+    return True, "support above the thresholds"
+
+
+def _depth_verdict(source, target, T, ext_t, inlier_points, cfg: CoarseConfig, stats: dict) -> tuple[bool, str]:
+    da = depth_agreement(source, target, T, inlier_points, cfg.verify, ext_t)
+    stats.update(depth_agreement=da.agreement, depth_pixels=da.pixels, depth_shared_coverage=da.shared_coverage,
+                 depth_median_difference=da.median_difference, depth_views=da.views)
+    if da.pixels < cfg.verify.min_pixels:
+        return False, (f"the two maps draw only {da.pixels} common pixels in {da.views} views of the overlap (at "
+                       f"least {cfg.verify.min_pixels} needed): too little overlap to check")
+    if da.agreement < cfg.verify.min_agreement:
+        return False, (f"rendered from the same {da.views} views of the overlap, only {da.agreement:.0%} of the "
+                       f"pixels both maps draw agree in depth (at least {cfg.verify.min_agreement:.0%} needed)")
+    return True, (f"support above the thresholds and {da.agreement:.0%} of the pixels both maps draw agree in "
+                  f"depth")
+
+
+def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, progress) -> RouteResult:
+    t0 = time.perf_counter()
+    ext_s, ext_t = source.robust_extent(), target.robust_extent()
+    counts = dict(pairs.counts)
+    if len(pairs.p) < 3:
+        return RouteResult(name, None, False, f"only {len(pairs.p)} correspondences were found", counts, {},
+                           time.perf_counter() - t0)
+    progress(f"{name} route: solving the closed-form Sim(3)" + (" in RANSAC" if cfg.method == "r" else ""))
+    T, _, stats = _solve(pairs, ext_s, ext_t, cfg, g)
+    if T is None or not _valid(T):
+        return RouteResult(name, None, False, "every hypothesis was degenerate (zero scale or collinear points)",
+                           counts, stats, time.perf_counter() - t0)
     if cfg.polish.enabled:
-        t3 = time.perf_counter()
-        progress("polishing with scaled ICP")
-        with_f = cfg.polish.use_features and cfg.match.fpfh_weight == 0
+        progress(f"{name} route: polishing with scaled ICP")
+        with_f = cfg.polish.use_features and cfg.match.fpfh_weight == 0 and fs is not None
         pr = polish_icp(source.means[cand_s], target.means[cand_t], T, ext_t, cfg.polish,
                         fs if with_f else None, ft if with_f else None)
-        T = pr.T_target_source
+        if _valid(pr.T_target_source):
+            T = pr.T_target_source
         stats.update(polish_accepted=pr.accepted, cost_before_polish=pr.score_before,
                      cost_after_polish=pr.score_after)
-        seconds["polish"] = time.perf_counter() - t3
-
-    inl, cov, cov_frac = support(T, p, q, cfg.ransac.inlier_threshold * ext_t, cfg.ransac.coverage_voxel * ext_t)
+    inl, cov, cov_frac = support(T, pairs.p, pairs.q, cfg.ransac.inlier_threshold * ext_t,
+                                 cfg.ransac.coverage_voxel * ext_t)
     counts["inlier_pairs"] = int(inl.sum())
     stats.update(inlier_fraction=float(inl.float().mean()), coverage_voxels=cov, coverage_fraction=cov_frac)
-    trusted, reason = True, "support above the thresholds"
-    if stats["inlier_fraction"] < cfg.min_inlier_fraction:
-        trusted = False
-        reason = (f"only {stats['inlier_fraction']:.1%} of the correspondences agree with the result (at least "
-                  f"{cfg.min_inlier_fraction:.0%} needed): do the maps overlap?")
-    elif cov_frac < cfg.min_coverage_fraction or cov < cfg.min_coverage:
-        trusted = False
-        reason = (f"the agreeing correspondences cover {cov} voxels, {cov_frac:.0%} of those matched (at least "
-                  f"{cfg.min_coverage} and {cfg.min_coverage_fraction:.0%} needed): the support is too local to "
-                  f"trust (a repeated object?)")
+    trusted, reason = _support_verdict(stats, cfg)
+    if cfg.verify.enabled and trusted:
+        progress(f"{name} route: rendering both maps to check depth agreement")
+        trusted, reason = _depth_verdict(source, target, T, ext_t, pairs.q[inl], cfg, stats)
+    return RouteResult(name, T, trusted, reason, counts, stats, time.perf_counter() - t0)
+
+
+AGREEMENT_TIE = 0.02
+"""Routes whose depth agreements differ by less than this are equally good: the first in route order wins."""
+
+
+def _best(results: dict[str, RouteResult]) -> RouteResult:
+    """Among trusted results, the highest depth agreement (the one figure that does not depend on a route's own
+    correspondences), near-ties going to the earlier route (semantic, geometric, union); with none trusted,
+    the best-covered result, to report."""
+    solved = [r for r in results.values() if r.T_target_source is not None]
+    if not solved:
+        return next(iter(results.values()))
+    trusted = [r for r in solved if r.trusted]
+    if not trusted:
+        return max(solved, key=lambda r: r.support.get("coverage_fraction", -1.0))
+    agreement = lambda r: r.support.get("depth_agreement", 0.0)  # noqa: E731 - absent with the check off
+    top = max(agreement(r) for r in trusted)
+    return next(r for r in trusted if agreement(r) >= top - AGREEMENT_TIE)
+
+
+def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
+                  progress: Callable[[str], None] = lambda stage: None, relevancy=None) -> RegistrationResult:
+    """T_target_source for two maps, no initial guess. The semantic route needs per-Gaussian features of one
+    encoder in both maps; `auto` falls back to the geometric route alone when they have none."""
+    for name, m in (("source", source), ("target", target)):
+        why = unusable_reason(m)
+        if why:
+            raise RegistrationError(f"the {name} map ({m.source}) {why}")
+    have_features = source.features is not None and target.features is not None
+    if cfg.route == "semantic" and not have_features:
+        missing = "source" if source.features is None else "target"
+        raise RegistrationError(f"the {missing} map has no per-Gaussian features (the semantic route needs them)")
+    if have_features and source.features.shape[1] != target.features.shape[1]:
+        raise RegistrationError(f"feature widths differ: source {source.features.shape[1]}, target "
+                                f"{target.features.shape[1]} (were both maps made with one encoder?)")
+    g = torch.Generator().manual_seed(cfg.seed)
+    seconds: dict[str, float] = {}
+    t0 = time.perf_counter()
+    source, target = source.to("cpu"), target.to("cpu")
+
+    progress("extracting Gaussians")
+    cand_s, cand_t = prefilter(source, cfg.extract, g), prefilter(target, cfg.extract, g)
+    counts = {"gaussians": {"source": len(source), "target": len(target)},
+              "filtered": {"source": len(cand_s), "target": len(cand_t)}}
+    for name, idx in (("source", cand_s), ("target", cand_t)):
+        if len(idx) < MIN_GAUSSIANS:
+            raise RegistrationError(
+                f"only {len(idx)} Gaussians of the {name} map pass the opacity (≥ {cfg.extract.min_opacity}) and "
+                f"size filters (at least {MIN_GAUSSIANS} needed; is the map trained?)")
+
+    sets: dict[str, _Correspondences] = {}
+    fs = ft = None
+    geometric_rule = "geometric: FPFH of the voxel-thinned centres, automatic selection"
+    rule = geometric_rule
+    semantic_error = None
+    if cfg.route in ("auto", "semantic") and have_features:
+        progress("matching semantic features")
+        try:
+            sets["semantic"], fs, ft, rule = _semantic(source, target, cand_s, cand_t, cfg, g, relevancy)
+        except RegistrationError as e:
+            if cfg.route == "semantic" or cfg.extract.queries:
+                raise
+            semantic_error = str(e)
+    seconds["extract_match"] = time.perf_counter() - t0
+    if cfg.route in ("auto", "geometric"):
+        t1 = time.perf_counter()
+        progress("describing the geometry (FPFH)")
+        sets["geometric"] = _geometric(source, target, cand_s, cand_t, cfg, g)
+        seconds["geometric_match"] = time.perf_counter() - t1
+    results = {}
+    for name, pairs in sets.items():
+        results[name] = _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, progress)
+        seconds[name] = results[name].seconds
+    if len(sets) == 2 and not any(r.trusted for r in results.values()):
+        # Neither route alone is trusted: pooled, their correspondences may be.
+        union = _union(sets["semantic"], sets["geometric"])
+        results["union"] = _run_route("union", union, source, target, cand_s, cand_t, fs, ft, cfg, g, progress)
+        seconds["union"] = results["union"].seconds
+    if semantic_error:
+        results["semantic"] = RouteResult("semantic", None, False, semantic_error)
+    best = _best(results)
+    if best.T_target_source is None:
+        raise RegistrationError("; ".join(f"{n} route: {r.reason}" for n, r in results.items()))
     seconds["total"] = time.perf_counter() - t0
-    return RegistrationResult(T, trusted, reason, sel.rule, counts, stats, seconds)
+    counts.update(best.counts)
+    reason = best.reason if len(results) == 1 else f"{best.route} route: {best.reason}"
+    if best.route == "union":
+        rule = f"{rule}; and {geometric_rule}"
+    elif best.route == "geometric":
+        rule = geometric_rule
+    return RegistrationResult(best.T_target_source, best.trusted, reason, rule, best.route,
+                              {n: r.summary() for n, r in results.items()}, counts, best.support, seconds)

@@ -70,6 +70,8 @@ def polish_icp(source_points: Tensor, target_points: Tensor, T_init: Sim3, targe
         if cfg.use_features and source_features is not None and target_features is not None:
             w = w * (source_features[ok] * target_features[j_ok]).sum(-1).double().clamp_min(0)
         s, R, t = solve_sim3(x[ok][None], tgt[j_ok][None], w[None])
+        if not (torch.isfinite(s[0]) and s[0] > 0):  # no weight left (features that all disagree)
+            break
         step = Sim3(float(s[0]), R[0], t[0])
         T = step @ T
         if abs(step.s - 1) < 1e-7 and (step.R - torch.eye(3, dtype=torch.float64)).abs().max() < 1e-7 and \

@@ -104,19 +104,22 @@ def _sample_triplets(p: Tensor, q: Tensor, w: Tensor, n: int, cfg: RansacConfig,
 
 
 def _refit(s, R, t, p, q, w, thr, iterations):
-    inl = None
     for _ in range(iterations):
         inl = _residuals(s[None], R[None], t[None], p, q)[0] < thr
         if inl.sum() < 3:
             break
-        s, R, t = (x[0] for x in solve_sim3(p[inl][None], q[inl][None], w[inl][None]))
+        s2, R2, t2 = (x[0] for x in solve_sim3(p[inl][None], q[inl][None], w[inl][None]))
+        if not (torch.isfinite(s2) and s2 > 0):
+            break
+        s, R, t = s2, R2, t2
     inl = _residuals(s[None], R[None], t[None], p, q)[0] < thr
     return s, R, t, inl
 
 
 def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_extent: float, cfg: RansacConfig,
-                generator: torch.Generator) -> RansacResult:
-    """p, q: [E, 3] matched source and target points, w: [E] weights -> the best-covered Sim(3)."""
+                generator: torch.Generator) -> RansacResult | None:
+    """p, q: [E, 3] matched source and target points, w: [E] weights -> the best-covered Sim(3), or None when
+    every minimal set sampled was degenerate (collinear, too short, or solved to a zero scale)."""
     E = len(p)
     if E < 3:
         raise ValueError(f"RANSAC needs at least 3 correspondences, got {E}")
@@ -140,6 +143,10 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
             continue
         s, R, t = solve_sim3(p[tri], q[tri], w[tri])
         solved += len(tri)
+        ok = torch.isfinite(s) & (s > 0) & torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1)
+        if not ok.any():
+            continue
+        s, R, t = s[ok], R[ok], t[ok]
         inl = _residuals(s, R, t, ps, qs) < thr
         cov = _coverage(inl, vid, n_vox)
         frac = inl.float().mean(1)
@@ -151,7 +158,7 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
             needed = max(cfg.min_hypotheses,
                          int(math.log(1 - cfg.confidence) / math.log(max(1 - eps**3, 1e-12))) + 1)
     if not best:
-        raise ValueError("RANSAC found no non-degenerate minimal set among the correspondences")
+        return None
     n_vox_all = int(vid_all.max()) + 1
     results = []
     for _, _, s, R, t in best:  # refits in float64: the result is as exact as the data

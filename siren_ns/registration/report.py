@@ -50,6 +50,17 @@ def report_markdown(title: str, pairs: list[dict], fused_info: dict) -> str:
                      f"pairs {c['matched_pairs']:,}; inliers {c['inlier_pairs']:,} "
                      f"({s['inlier_fraction']:.1%}, covering {s['coverage_voxels']} voxels, "
                      f"{s['coverage_fraction']:.0%} of those matched)")
+        if s.get("depth_pixels"):
+            lines.append(f"- depth agreement: {s['depth_agreement']:.0%} of the {s['depth_pixels']:,} pixels both maps "
+                         f"draw in {s['depth_views']} views of the overlap")
+        lines.append(f"- route: **{p.get('route', 'semantic')}**")
+        for name, r in p.get("routes", {}).items():
+            rs = r["support"]
+            fig = (f"{rs['inlier_fraction']:.1%} of {r['counts'].get('matched_pairs', 0):,} pairs agree, coverage "
+                   f"{rs['coverage_fraction']:.0%}" if "inlier_fraction" in rs else "no transform")
+            if rs.get("depth_pixels"):
+                fig += f", depth agreement {rs['depth_agreement']:.0%}"
+            lines.append(f"  - {name}: {'trusted' if r['trusted'] else 'not trusted'}; {fig}; {r['reason']}")
         lines.append("- seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in p["seconds"].items()))
         lines += ["", "| target | before | after |", "|---|---|---|",
                   "| " + " | ".join(f"![{f}]({f})" for f in p["pictures"]) + " |", ""]

@@ -1,0 +1,198 @@
+"""Calibrate the trust decision: its two signals for correct and for wrong transforms of the same map pairs.
+
+For each pair with a known T_target_source, the correspondence support (inlier fraction and voxel coverage
+of the route's own pairs) and the depth agreement (both maps rendered from shared views of the overlap) are
+evaluated at the true transform and at wrong ones: the truth rotated about the overlap's centre by a few
+degrees up to 180°, shifted by fractions of the target's extent, scaled, and the source map mirrored.
+
+    .venv/bin/python scripts/calibrate_trust.py --suites easy hard --seeds 3 --json bench_out/trust.json
+    .venv/bin/python scripts/calibrate_trust.py --fox-pairs bench_out/fox_pairs/pair.json ...
+
+A wrong transform is one with RE ≥ 1° or TE ≥ 1 % (the benchmarks' failure); the output says, per signal,
+the range over correct and over wrong transforms, so the thresholds' margins can be read off.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from siren_ns.bench.pairs import SUITES, make_registration_pair
+from siren_ns.gaussians import GaussianMap
+from siren_ns.geometry import metrics
+from siren_ns.geometry.sim3 import Sim3
+from siren_ns.registration import pipeline as P
+from siren_ns.registration.ransac import support
+from siren_ns.registration.verify import depth_agreement
+
+
+def _rot(axis: torch.Tensor, deg: float) -> torch.Tensor:
+    a = torch.nn.functional.normalize(axis.double(), dim=0)
+    K = torch.tensor([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]], dtype=torch.float64)
+    th = math.radians(deg)
+    return torch.eye(3, dtype=torch.float64) + math.sin(th) * K + (1 - math.cos(th)) * K @ K
+
+
+def perturbations(T: Sim3, centre: torch.Tensor, extent: float, g: torch.Generator) -> list[tuple[str, Sim3]]:
+    """Wrong transforms around the truth: rotations about `centre` (target frame), shifts, scalings."""
+    out = [("true", T)]
+    for deg in (0.3, 1, 2, 5, 10, 30, 90, 180):
+        R = _rot(torch.randn(3, generator=g, dtype=torch.float64), deg)
+        about = Sim3(1.0, R, centre - R @ centre)
+        out.append((f"rot{deg}", about @ T))
+    for frac in (0.003, 0.01, 0.02, 0.05, 0.1, 0.25):
+        d = torch.nn.functional.normalize(torch.randn(3, generator=g, dtype=torch.float64), dim=0) * frac * extent
+        out.append((f"shift{frac}", Sim3(1.0, torch.eye(3, dtype=torch.float64), d) @ T))
+    for f in (1.02, 1.05, 1.2):
+        out.append((f"scale{f}", Sim3(f, torch.eye(3, dtype=torch.float64), centre * (1 - f)) @ T))
+    return out
+
+
+def mirrored(gmap: GaussianMap) -> GaussianMap:
+    """The map reflected through the plane x = its centre's x: another map, of the mirror image of the place."""
+    c = gmap.means.double().mean(0)
+    means = gmap.means.double().clone()
+    means[:, 0] = 2 * c[0] - means[:, 0]
+    q = gmap.quats.clone()  # M R M (M = diag(−1, 1, 1)) has the quaternion (w, x, −y, −z); SH colour left as is
+    q[:, 2], q[:, 3] = -q[:, 2], -q[:, 3]
+    return replace(gmap, means=means.to(gmap.means.dtype), quats=q, source=f"mirrored({gmap.source})")
+
+
+def signals(source, target, T, pairs, cfg: P.CoarseConfig, ext_t) -> dict:
+    """The trust signals of T: the correspondence support and the depth agreement around its agreeing pairs."""
+    inl, cov, frac = support(T, pairs.p, pairs.q, cfg.ransac.inlier_threshold * ext_t, cfg.ransac.coverage_voxel * ext_t)
+    t = time.perf_counter()
+    da = depth_agreement(source, target, T, pairs.q[inl], cfg.verify, ext_t)
+    return {"inlier_fraction": float(inl.double().mean()), "coverage_fraction": frac, "coverage_voxels": cov,
+            "depth_agreement": da.agreement, "depth_pixels": da.pixels, "depth_median_difference": da.median_difference,
+            "verify_seconds": time.perf_counter() - t}
+
+
+def route_pairs(source, target, cfg: P.CoarseConfig, route: str):
+    g = torch.Generator().manual_seed(cfg.seed)
+    cand_s, cand_t = P.prefilter(source, cfg.extract, g), P.prefilter(target, cfg.extract, g)
+    if route == "semantic":
+        return P._semantic(source, target, cand_s, cand_t, cfg, g, None)[0]
+    return P._geometric(source, target, cand_s, cand_t, cfg, g)
+
+
+def evaluate(name: str, source: GaussianMap, target: GaussianMap, T_true: Sim3, cfg: P.CoarseConfig,
+             routes: list[str], seed: int, disjoint: tuple[GaussianMap, GaussianMap] | None = None) -> list[dict]:
+    """Signals at the truth and at wrong transforms; `disjoint`: (source, target) maps with no overlap."""
+    ext_t = target.robust_extent()
+    rows = []
+    g = torch.Generator().manual_seed(seed)
+    moved = T_true.apply(source.means.double())
+    lo, hi = target.robust_box()
+    inside = ((moved >= lo.double()) & (moved <= hi.double())).all(-1)
+    centre = moved[inside].mean(0) if inside.sum() > 10 else moved.mean(0)
+    for route in routes:
+        if route == "semantic" and (source.features is None or target.features is None):
+            continue
+        pairs = route_pairs(source, target, cfg, route)
+        for label, T in perturbations(T_true, centre, ext_t, g):
+            re = metrics.rotation_error_deg(T.R, T_true.R)
+            te = metrics.translation_error_pct(T, T_true, source.means, ext_t)
+            row = {"pair": name, "route": route, "case": label, "RE": re, "TE": te,
+                   "correct": re < 1 and te < 1, **signals(source, target, T, pairs, cfg, ext_t)}
+            rows.append(row)
+            print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
+    # The pipeline's own answers where no answer is right: the source mirrored, and (synthetic) disjoint crops.
+    wrong_inputs = [("mirrored-source", mirrored(source), target)] + ([("disjoint", *disjoint)] if disjoint else [])
+    for label, src, target in wrong_inputs:
+        ext_t = target.robust_extent()
+        for route in routes:
+            if route == "semantic" and (src.features is None or target.features is None):
+                continue
+            quick = replace(cfg, route=route, verify=replace(cfg.verify, enabled=False))
+            try:
+                res = P.register_pair(src, target, quick)
+            except P.RegistrationError as e:
+                print(json.dumps({"pair": name, "case": label, "route": route, "refused": str(e)}), flush=True)
+                continue
+            pairs = route_pairs(src, target, cfg, route)
+            row = {"pair": name, "route": route, "case": f"{label}, pipeline", "RE": float("nan"), "TE": float("nan"),
+                   "correct": False, **signals(src, target, res.T_target_source, pairs, cfg, ext_t)}
+            rows.append(row)
+            print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
+    return rows
+
+
+def summarise(rows: list[dict]) -> str:
+    """Per route and signal: its range over correct transforms, over wrong ones, and over the nearly right wrong
+    ones (RE < 3° and TE < 3 %, where a threshold may reasonably fall either way)."""
+    lines = ["| signal | route | correct: min / median / max | wrong: min / median / max | wrong, RE < 3° and TE < 3 % |",
+             "|---|---|---|---|---|"]
+
+    def rng(xs):
+        x = torch.tensor([v for v in xs if math.isfinite(v)], dtype=torch.float64)
+        return f"{x.min():.3f} / {x.median():.3f} / {x.max():.3f} ({len(x)})" if len(x) else "—"
+
+    for route in sorted({r["route"] for r in rows if "inlier_fraction" in r and "case" in r}):
+        rr = [r for r in rows if r["route"] == route and "inlier_fraction" in r]
+        for sig in ("inlier_fraction", "coverage_fraction", "depth_agreement", "depth_median_difference"):
+            ok = [r[sig] for r in rr if r["correct"]]
+            bad = [r[sig] for r in rr if not r["correct"]]
+            near = [r[sig] for r in rr if not r["correct"] and r["RE"] < 3 and r["TE"] < 3]
+            lines.append(f"| {sig} | {route} | {rng(ok)} | {rng(bad)} | {rng(near)} |")
+    return "\n".join(lines)
+
+
+def load_fox_pair(path: Path) -> tuple[GaussianMap, GaussianMap, Sim3, str]:
+    """(source, target, T_target_source between their model frames, name) of a scripts/make_fox_pairs.py pair."""
+    from siren_ns.bench.fox_pairs import read_pair
+    from siren_ns.io import read_map
+    from siren_ns.registration.frames import model_from_data
+
+    pair = read_pair(path)
+    src, tgt = read_map(pair.source_config), read_map(pair.target_config)
+    M_src, M_tgt = (model_from_data(m.extra["dataparser_transforms"]) for m in (src, tgt))
+    return src, tgt, M_tgt @ pair.T_target_source @ M_src.inverse(), f"fox-{pair.root.name}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suites", nargs="*", default=[], choices=sorted(SUITES))
+    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--plain", action="store_true", help="also drop the synthetic maps' features (geometric only)")
+    ap.add_argument("--fox-pairs", nargs="*", type=Path, default=[],
+                    help="pair.json files of scripts/make_fox_pairs.py (runs + ground truth)")
+    ap.add_argument("--lifted", action="store_true", help="also lift xfeat features onto both fox maps (plain maps)")
+    ap.add_argument("--routes", nargs="*", default=["semantic", "geometric"])
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    cfg = P.CoarseConfig()
+    rows = []
+    for suite in args.suites:
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
+            pair = make_registration_pair(SUITES[suite](seed))
+            apart = make_registration_pair(replace(SUITES[suite](seed), overlap=0.0))
+            maps = [pair.source, pair.target, apart.source, apart.target]
+            if args.plain:
+                maps = [m.without_features() for m in maps]
+            rows += evaluate(f"{suite}{'-plain' if args.plain else ''}-{seed}", maps[0], maps[1], pair.T_target_source,
+                             cfg, args.routes, seed, disjoint=(maps[2], maps[3]))
+    for pj in args.fox_pairs:
+        source, target, T_true, name = load_fox_pair(pj)
+        rows += evaluate(name, source, target, T_true, cfg, args.routes, 0)
+        if args.lifted:
+            from siren_ns.registration.lift import LiftConfig, lift_features
+
+            lifted = [lift_features(m.without_features(), LiftConfig()) for m in (source, target)]
+            rows += evaluate(f"{name}-lifted", *lifted, T_true, cfg, ["semantic"], 0)
+    print(summarise(rows))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"rows": rows, "summary": summarise(rows)}, indent=1, default=str))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,147 @@
+"""A check of a registration that does not depend on the matches: both maps rendered from the same views.
+
+Where a result is right, the two maps show the same surfaces in their overlap, so their rendered depths agree
+wherever both maps draw something. A wrong result (a repeated object matched to its twin, a mirrored or
+shifted map, another place) puts different surfaces behind the same pixels. The views look at the region the
+result's agreeing correspondences cover, enlarged so that its surroundings are judged too, and both maps are
+cropped to that enlarged region, so that content only one map has cannot hide the overlap from the cameras.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from siren_ns.gaussians import GaussianMap
+from siren_ns.geometry.sim3 import Sim3
+from siren_ns.render import render_map
+from siren_ns.render.cameras import PinholeCameras, intrinsics, ring_cameras
+from siren_ns.render.view_planning import principal_frame
+
+
+@dataclass
+class VerifyConfig:
+    """Depth agreement of the two maps rendered from shared views of their overlap."""
+
+    enabled: bool = True
+    """Render the check (else only the correspondence support decides)."""
+    views: int = 6
+    """Views on rings around the overlap, looking at it."""
+    width: int = 64
+    """Width of each view in pixels (the check needs many pixels, not detail)."""
+    height: int = 48
+    """Height of each view in pixels."""
+    enlarge: float = 1.25
+    """The robust box of the agreeing correspondences' target points (in its principal frame) is enlarged by
+    this factor, so that their surroundings are judged too, before both maps are cropped to it and the views
+    are planned around it."""
+    depth_tolerance: float = 0.01
+    """Two depths agree when they differ by less than this fraction of the target's robust extent."""
+    min_alpha: float = 0.5
+    """A map draws a pixel when its rendered opacity there is above this."""
+    min_pixels: int = 200
+    """Fewer pixels drawn by both maps than this: no verdict (the overlap is too small to see)."""
+    min_opacity: float = 0.3
+    """Only Gaussians at least this opaque are rendered (faint floaters differ between any two maps)."""
+    skip_dominant_plane: bool = True
+    """Pixels where both maps show the overlap's dominant plane (a floor, a wall) are not counted: a plane
+    agrees with itself under any rotation about its normal and any shift along it, so where it fills the
+    views it would vouch for such wrong results. Pixels where one map shows the plane and the other
+    something in front of it still count."""
+    plane_fraction: float = 0.2
+    """A plane is dominant when at least this fraction of the target's Gaussians in the overlap lie on it."""
+    min_agreement: float = 0.55
+    """A result is trusted only if at least this fraction of the pixels drawn by both maps agree in depth."""
+
+
+@dataclass
+class DepthAgreement:
+    agreement: float
+    """Fraction of the pixels drawn by both maps whose depths agree (nan when `pixels` is 0)."""
+    pixels: int
+    """Pixels drawn by both maps, over all views."""
+    shared_coverage: float
+    """Pixels drawn by both over pixels drawn by either: how much of what the views see both maps hold."""
+    median_difference: float
+    """Median depth difference over the pixels drawn by both, as a fraction of the target's extent."""
+    views: int
+
+
+def _crop(gmap: GaussianMap, centre: Tensor, R: Tensor, lo: Tensor, hi: Tensor) -> GaussianMap:
+    local = (gmap.means.double() - centre) @ R
+    return gmap.select(((local >= lo) & (local <= hi)).all(-1))
+
+
+def _dominant_plane(points: Tensor, tolerance: float, min_fraction: float) -> Tensor | None:
+    """(n [3], d) of the plane n·x = d holding at least `min_fraction` of `points` [P, 3], or None."""
+    import open3d as o3d
+
+    if len(points) < 100:
+        return None
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.double().cpu().numpy()))
+    o3d.utility.random.seed(0)
+    plane, inliers = pcd.segment_plane(tolerance, 3, 200)
+    if len(inliers) < min_fraction * len(points):
+        return None
+    return torch.tensor(plane, dtype=torch.float64)
+
+
+def _plane_distance(depth: Tensor, cams: PinholeCameras, plane: Tensor) -> Tensor:
+    """|n·X + d| of each pixel's surface point X (camera-z depth) for the plane (n [3], d). depth: [C, H, W]"""
+    H, W = depth.shape[1:]
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64) + 0.5, torch.arange(W, dtype=torch.float64) + 0.5,
+                          indexing="ij")
+    pix = torch.stack((u, v, torch.ones_like(u)), -1)  # [H, W, 3]
+    rays = torch.einsum("cij,hwj->chwi", torch.linalg.inv(cams.K.double()), pix)
+    X = torch.einsum("cij,chwj->chwi", cams.c2w[:, :3, :3].double(), rays * depth.double()[..., None])
+    X = X + cams.c2w[:, None, None, :3, 3].double()
+    return (X @ plane[:3] + plane[3]).abs()
+
+
+def overlap_views(points: Tensor, cfg: VerifyConfig) -> tuple[PinholeCameras, Tensor, Tensor, Tensor, Tensor]:
+    """Views around the robust box of `points` [P, 3] (target frame), enlarged by `cfg.enlarge`.
+
+    -> (cameras, centre [3], rotation [3, 3] of the box's principal frame, lo [3], hi [3] of the enlarged box)
+    """
+    centre, R, lo, hi = principal_frame(points)
+    half = cfg.enlarge * (hi - lo).clamp_min(1e-3 * (hi - lo).norm()) / 2
+    radius = 1.1 * half.norm().item() / torch.tan(torch.deg2rad(torch.tensor(30.0))).item()
+    rings = ring_cameras(torch.zeros(3, dtype=torch.float64), radius, cfg.views, cfg.width, cfg.height, 60.0,
+                         elevations_deg=(35.0, -35.0, 65.0, -65.0), seed=1)
+    to_world = torch.eye(4, dtype=torch.float64)
+    to_world[:3, :3], to_world[:3, 3] = R, centre
+    c2w = (to_world @ rings.c2w.double()).float()
+    K = intrinsics(60.0, cfg.width, cfg.height).expand(len(c2w), 3, 3).clone()
+    return PinholeCameras(c2w, K, cfg.width, cfg.height), centre, R, -half, half
+
+
+def depth_agreement(source: GaussianMap, target: GaussianMap, T_target_source: Sim3, focus: Tensor,
+                    cfg: VerifyConfig, target_extent: float) -> DepthAgreement:
+    """Render both maps (the source moved by T) from views around `focus` [P, 3] (target-frame points of the
+    overlap: the agreeing correspondences' target ends) and compare their depths."""
+    if len(focus) < 10:
+        return DepthAgreement(float("nan"), 0, 0.0, float("nan"), 0)
+    cams, centre, R, lo, hi = overlap_views(focus.double(), cfg)
+    opaque = lambda m: m.select(m.opacities >= cfg.min_opacity).without_features()  # noqa: E731
+    moved = opaque(_crop(source.transformed(T_target_source), centre, R, lo, hi))
+    tgt = opaque(_crop(target, centre, R, lo, hi))
+    if len(moved) == 0 or len(tgt) == 0:
+        return DepthAgreement(float("nan"), 0, 0.0, float("nan"), len(cams))
+    tol = cfg.depth_tolerance * target_extent
+    with torch.no_grad():
+        a, b = render_map(tgt, cams), render_map(moved, cams)
+    da, db = a.depth[..., 0], b.depth[..., 0]
+    drawn_a, drawn_b = a.alpha[..., 0] > cfg.min_alpha, b.alpha[..., 0] > cfg.min_alpha
+    both, either = drawn_a & drawn_b, drawn_a | drawn_b
+    plane = _dominant_plane(tgt.means, tol, cfg.plane_fraction) if cfg.skip_dominant_plane else None
+    if plane is not None:
+        on_a = _plane_distance(da, cams, plane) < tol
+        on_b = _plane_distance(db, cams, plane) < tol
+        both &= ~(on_a & on_b)
+    n = int(both.sum())
+    diff = (da - db).abs()[both]
+    return DepthAgreement(float((diff < tol).sum()) / n if n else float("nan"), n,
+                          n / max(int(either.sum()), 1),
+                          float(diff.median()) / target_extent if n else float("nan"), len(cams))
