@@ -16,6 +16,7 @@ from siren_ns.geometry.sim3 import Sim3
 from siren_ns.io import read_map, write_ply
 from siren_ns.registration.frames import in_data_frames, model_from_data
 from siren_ns.registration.lift import LiftConfig, lift_features
+from siren_ns.registration.pipeline import CoarseConfig
 
 
 def _pair(seed=0, n=8_000, **kw):
@@ -34,6 +35,11 @@ def maps(tmp_path_factory):
 
 def _cfg(out, **kw):
     return dataclasses.replace(RegisterConfig(output_dir=out, dataset_views=2, view_width=96, view_height=72), **kw)
+
+
+def _semantic_cfg(out, **kw):
+    """For tests of what happens around registration: the semantic route alone is enough, and faster."""
+    return _cfg(out, coarse=CoarseConfig(route="semantic"), **kw)
 
 
 def _digest(path):
@@ -66,7 +72,7 @@ def test_several_maps_each_registered_to_the_first(maps, tmp_path):
     root, pair = maps
     T_c_b = Sim3.random(torch.Generator().manual_seed(5), scale_range=(0.5, 2.0), max_translation=30.0)
     write_ply(pair.source.transformed(T_c_b), tmp_path / "c.ply")
-    doc = run(_cfg(tmp_path / "out", maps=(root / "a.ply", root / "b.ply", tmp_path / "c.ply")))
+    doc = run(_semantic_cfg(tmp_path / "out", maps=(root / "a.ply", root / "b.ply", tmp_path / "c.ply")))
     assert len(doc["pairs"]) == 2
     T_ab = Sim3.from_dict(doc["pairs"][0]["T_target_source"])
     T_ac = Sim3.from_dict(doc["pairs"][1]["T_target_source"])
@@ -156,7 +162,7 @@ def test_nerfstudio_runs_as_inputs_report_data_frames_too(maps, tmp_path):
     M = torch.cat((T_model_data.R, (T_model_data.t / T_model_data.s)[:, None]), 1)
     (b.parent / "dataparser_transforms.json").write_text(json.dumps({"transform": M.tolist(), "scale": T_model_data.s}))
     (a.parent / "dataparser_transforms.json").write_text(json.dumps({"transform": torch.eye(4)[:3].tolist(), "scale": 1.0}))
-    doc = run(_cfg(tmp_path / "out", source=b.parent, target=a))
+    doc = run(_semantic_cfg(tmp_path / "out", source=b.parent, target=a))
     p = doc["pairs"][0]
     T = Sim3.from_dict(p["T_target_source"])
     T_data = Sim3.from_dict(p["T_target_source_data_frames"])
@@ -212,5 +218,5 @@ def test_drop_invalid_drops_nan_gaussians(maps, tmp_path):
     write_ply(dataclasses.replace(pair.source, means=bad), tmp_path / "nan.ply")
     with pytest.raises(RegisterError, match="--drop-invalid"):
         run(_cfg(tmp_path / "out", source=tmp_path / "nan.ply", target=root / "a.ply"))
-    doc = run(_cfg(tmp_path / "out", source=tmp_path / "nan.ply", target=root / "a.ply", drop_invalid=True))
+    doc = run(_semantic_cfg(tmp_path / "out", source=tmp_path / "nan.ply", target=root / "a.ply", drop_invalid=True))
     assert doc["pairs"][0]["trusted"] and doc["fused"]["gaussians"] == len(pair.target) + len(pair.source) - 5

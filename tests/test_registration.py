@@ -258,16 +258,16 @@ def test_depth_agreement_separates_the_truth_from_wrong_transforms(suite, seed):
     focus = T.apply(pair.source.means[pair.source_in_overlap].double())
     cfg = VerifyConfig()
     truth = depth_agreement(pair.source, pair.target, T, focus, cfg, ext)
-    assert truth.pixels > 1000 and truth.agreement > cfg.min_agreement + 0.1, truth
+    assert truth.pixels > 1000 and truth.agreement > cfg.min_agreement + 0.2, truth
     c = focus.mean(0)
     _, axes, _, _ = principal_frame(focus)
     for k in range(3):  # 30° about each principal axis of the overlap, the least-spread one (a floor's normal) too
         R = torch.from_numpy(Rotation.from_rotvec(math.radians(30) * axes[:, k].numpy()).as_matrix())
         wrong = Sim3(1.0, R, c - R @ c) @ T
-        assert depth_agreement(pair.source, pair.target, wrong, focus, cfg, ext).agreement < cfg.min_agreement
+        assert depth_agreement(pair.source, pair.target, wrong, focus, cfg, ext).agreement < truth.agreement - 0.2
     for d in torch.eye(3, dtype=torch.float64):  # 5 % of the extent along each axis
         shifted = Sim3(1.0, torch.eye(3, dtype=torch.float64), 0.05 * ext * d) @ T
-        assert depth_agreement(pair.source, pair.target, shifted, focus, cfg, ext).agreement < cfg.min_agreement
+        assert depth_agreement(pair.source, pair.target, shifted, focus, cfg, ext).agreement < truth.agreement - 0.2
 
 
 def test_fuse_moves_the_source_and_keeps_features():

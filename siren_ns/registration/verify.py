@@ -52,8 +52,11 @@ class VerifyConfig:
     something in front of it still count."""
     plane_fraction: float = 0.2
     """A plane is dominant when at least this fraction of the target's Gaussians in the overlap lie on it."""
-    min_agreement: float = 0.55
-    """A result is trusted only if at least this fraction of the pixels drawn by both maps agree in depth."""
+    min_agreement: float = 0.3
+    """A result is trusted only if at least this fraction of the pixels drawn by both maps agree in depth.
+    Measured (scripts/calibrate_trust.py): correct results 0.43 on the real fox pair (maps trained 400 CPU
+    steps, rough depth) and 0.65–0.84 on generated pairs; the fox pair shifted by 2 % of its extent 0.13,
+    rotated by 5° 0.25."""
 
 
 @dataclass

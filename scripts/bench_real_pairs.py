@@ -1,0 +1,136 @@
+#!/usr/bin/env python
+"""Registration of real map pairs (scripts/make_fox_pairs.py): every route of ours and Open3D, same maps, one run.
+
+    .venv/bin/python scripts/bench_real_pairs.py bench_out/fox_pairs/split bench_out/fox_pairs/shared14 \
+        --json bench_out/real_pairs.json --markdown bench_out/real_pairs.md
+
+Rows per pair:
+  baked      the two semantic-splatfacto runs (features ψ(μ) from their checkpoints), auto route
+  SIREN-NR   the same, semantic route, closed form on all pairs
+  semantic   the same, semantic route alone
+  geometric  the same maps, FPFH route alone (no features used)
+  lifted     the source as its plain .ply (features dropped): xfeat features lifted onto it from rendered
+             views, as ns-siren-register does, then auto
+  open3d-classical-pipeline  Open3D on the Gaussian centres and colours (normalised by each map's extent)
+RE/TE/SE are scored against the ground truth between the runs' model frames (the data-frame Sim(3) of
+pair.json composed with each run's dataparser transform); TE over the source map's Gaussians, in % of the
+target's robust extent. Times are wall seconds on this machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from siren_ns.bench.fox_pairs import read_pair  # noqa: E402
+from siren_ns.geometry import metrics  # noqa: E402
+from siren_ns.geometry.sh_rotation import sh_to_rgb  # noqa: E402
+from siren_ns.io import read_map  # noqa: E402
+from siren_ns.io.atomic import write_text_atomic  # noqa: E402
+from siren_ns.registration.frames import model_from_data  # noqa: E402
+from siren_ns.registration.lift import LiftConfig, lift_features  # noqa: E402
+from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair  # noqa: E402
+
+OURS = {
+    "baked (auto)": CoarseConfig(),
+    "SIREN-NR": CoarseConfig(route="semantic", method="nr"),
+    "semantic": CoarseConfig(route="semantic"),
+    "geometric": CoarseConfig(route="geometric"),
+    "lifted (auto)": CoarseConfig(),
+}
+
+
+def _errors(T, T_true, source, target) -> dict:
+    ext = target.robust_extent()
+    return {"RE_deg": metrics.rotation_error_deg(T.R, T_true.R),
+            "TE_pct": metrics.translation_error_pct(T, T_true, source.means.double(), ext),
+            "SE_pct": metrics.scale_error_pct(T, T_true)}
+
+
+def run_pair(path: Path) -> list[dict]:
+    pair = read_pair(path)
+    source, target = read_map(pair.source_config), read_map(pair.target_config)
+    M_s, M_t = (model_from_data(m.extra["dataparser_transforms"]) for m in (source, target))
+    T_true = M_t @ pair.T_target_source @ M_s.inverse()
+    rows = []
+    for name, cfg in OURS.items():
+        src, extra = source, {}
+        if name.startswith("lifted"):
+            if pair.source_plain_ply is None:
+                continue
+            t0 = time.perf_counter()
+            plain = read_map(pair.source_plain_ply)
+            src = lift_features(plain, dataclasses.replace(LiftConfig(), encoder=target.encoder))
+            extra["lift_seconds"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        try:
+            res = register_pair(src, target, cfg)
+        except RegistrationError as e:
+            rows.append({"pair": pair.root.name, "method": name, "error": str(e), **extra})
+            print(json.dumps(rows[-1]), flush=True)
+            continue
+        rows.append({"pair": pair.root.name, "method": name, **_errors(res.T_target_source, T_true, source, target),
+                     "trusted": res.trusted, "route": res.route, "reason": res.reason,
+                     "seconds": res.seconds, "wall_seconds": time.perf_counter() - t0,
+                     "routes": {k: {"trusted": v["trusted"], "support": v["support"]} for k, v in res.routes.items()},
+                     **extra})
+        print(json.dumps({k: v for k, v in rows[-1].items() if k != "routes"}, default=str), flush=True)
+    from siren_ns.bench.baselines import CLASSICAL_PIPELINE, run_open3d_baselines
+
+    clouds = [(m.means.double().numpy(), sh_to_rgb(m.sh_dc).clamp(0, 1).double().numpy()) for m in (source, target)]
+    for r in run_open3d_baselines(*clouds[0], *clouds[1], seed=0, methods=[CLASSICAL_PIPELINE]):
+        row = {"pair": pair.root.name, "method": r.name, "seconds": {"total": r.seconds}}
+        row.update(_errors(r.T_target_source, T_true, source, target) if r.error is None else {"error": r.error})
+        rows.append(row)
+        print(json.dumps(row, default=str), flush=True)
+    return rows
+
+
+def markdown(rows: list[dict], machine: str) -> str:
+    lines = [f"Machine: {machine}.", "",
+             "| pair | method | RE ° | TE % | SE % | trusted | route | support (agreeing pairs, coverage, depth agreement) | seconds |",
+             "|---|---|---:|---:|---:|---|---|---|---:|"]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['pair']} | {r['method']} | — | — | — | refused | | {r['error'][:90]} | |")
+            continue
+        sup = ""
+        if "routes" in r:
+            s = r["routes"][r["route"]]["support"]
+            sup = f"{s.get('inlier_fraction', 0):.0%}, {s.get('coverage_fraction', 0):.0%}"
+            if "depth_agreement" in s:
+                sup += f", {s['depth_agreement']:.0%}"
+        secs = r["seconds"]["total"] + r.get("lift_seconds", 0.0)
+        lines.append(f"| {r['pair']} | {r['method']} | {r['RE_deg']:.3f} | {r['TE_pct']:.3f} | {r['SE_pct']:.3f} | "
+                     f"{r.get('trusted', '—')} | {r.get('route', '—')} | {sup} | {secs:.1f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("pairs", nargs="+", type=Path, help="pair folders (or pair.json files)")
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--markdown", type=Path)
+    args = ap.parse_args()
+    cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                if ln.startswith("model name")), "?")
+    machine = f"{cpu}, {torch.get_num_threads()} torch threads"
+    rows = [r for p in args.pairs for r in run_pair(p)]
+    md = markdown(rows, machine)
+    print(md)
+    if args.json:
+        write_text_atomic(args.json, json.dumps({"machine": machine, "rows": rows}, indent=1, default=str))
+    if args.markdown:
+        write_text_atomic(args.markdown, md + "\n")
+
+
+if __name__ == "__main__":
+    main()
