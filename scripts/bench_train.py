@@ -12,8 +12,10 @@ set-up (image loading and undistortion, our 2D feature extraction, into a fresh 
 separately and not counted. `loop_ms` is the wall time from one step's start to the next's, which
 also holds nerfstudio's logging and eval checks.
 
-Peak memory: torch.cuda.max_memory_allocated, reset after set-up (`peak_train_mib`); the peak of
-set-up alone is `peak_setup_mib`.
+Peak memory: torch.cuda.max_memory_allocated, reset after set-up (`peak_train_mib`: the largest of
+every step's own peak, the peaks between steps and the peak after the last step, which holds the
+final checkpoint's save); the peak of set-up alone is `peak_setup_mib`. Per window, the largest step
+peak (`windows[...].peak_mib`); `memory.top_steps` names the steps with the highest peaks.
 
     python scripts/bench_train.py --data /path/to/fox --downscale 4 --iters 600 --json out.json
     python scripts/bench_train.py --device cpu --data fox --downscale 8 --iters 5   # ours only
@@ -24,7 +26,12 @@ Diagnostics (CUDA), on the last steps, which are then left out of the timing: `-
 counts the host-device synchronisations per step (torch.cuda.set_sync_debug_mode, with the source
 lines that caused them), and `--profile K` runs torch.profiler over the last K steps and writes the
 top operators and kernels, launch and sync counts per step (and a gzipped Chrome trace with
---trace) into `--profile-dir`.
+--trace) into `--profile-dir`. `--memory-steps K` (CUDA) records the allocator's history over K
+steps (from `--memory-from`, default just before the sync-counted steps; those steps are not timed
+either) and reports what is alive at that window's peak: the persistent part (parameters, gradients
+and optimizer state per optimizer group, cached images and features) and the allocations made inside
+the window, grouped by the Python line that made them (`diagnostics.memory_window`, and a table
+`memory_<method><tag>.txt` in `--profile-dir`).
 """
 
 from __future__ import annotations
@@ -216,6 +223,88 @@ class Diagnostics:
         return summary
 
 
+MIB = 2**20
+
+
+def _nbytes(t) -> int:
+    import torch
+
+    return t.numel() * t.element_size() if torch.is_tensor(t) and t.is_cuda else 0
+
+
+def memory_breakdown(trainer) -> dict:
+    """MiB on the GPU now: per optimizer group its parameters, gradients and optimizer state; the
+    datamanager's cached images and features; what is left of torch.cuda.memory_allocated."""
+    import torch
+
+    groups, known = {}, 0
+    for name, opt in trainer.optimizers.optimizers.items():
+        params = [p for g in opt.param_groups for p in g["params"]]
+        row = {"param": sum(_nbytes(p) for p in params), "grad": sum(_nbytes(p.grad) for p in params),
+               "state": sum(_nbytes(t) for st in opt.state.values() for t in st.values())}
+        known += sum(row.values())
+        groups[name] = {k: v / MIB for k, v in row.items()}
+    dm = trainer.pipeline.datamanager
+    data = {}
+    for attr in ("cached_train", "cached_eval"):
+        items = dm.__dict__.get(attr) or []
+        data[attr] = sum(_nbytes(v) for d in items for v in d.values()) / MIB
+    for attr in ("train_features", "eval_features"):
+        data[attr] = sum(_nbytes(t) for t in dm.__dict__.get(attr) or []) / MIB
+    known += sum(data.values()) * MIB
+    total = torch.cuda.memory_allocated()
+    return {"allocated": total / MIB, "groups": groups, "data": data, "other": (total - known) / MIB}
+
+
+def analyse_memory_history(snapshot: dict, base: int, top: int = 25) -> dict:
+    """The allocator trace of a window (torch.cuda.memory._snapshot()): replay it from `base` bytes
+    allocated at its start, find its peak, and group the blocks allocated inside the window and still
+    alive then by the line that allocated them (innermost frame, and the innermost frame in our code,
+    nerfstudio's or gsplat's)."""
+    from collections import defaultdict
+
+    trace = next((t for t in snapshot.get("device_traces", []) if t), [])
+    cur = peak = base
+    peak_i = -1
+    for i, e in enumerate(trace):
+        if e["action"] == "alloc":
+            cur += e["size"]
+            if cur > peak:
+                peak, peak_i = cur, i
+        elif e["action"] == "free_completed":
+            cur -= e["size"]
+    live, freed_before = {}, 0
+    for e in trace[: peak_i + 1]:
+        if e["action"] == "alloc":
+            live[e["addr"]] = e
+        elif e["action"] == "free_completed":
+            if live.pop(e["addr"], None) is None:
+                freed_before += e["size"]  # a block from before the window
+
+    def where(f):
+        return f"{'/'.join(Path(f['filename']).parts[-2:])}:{f['line']} {f['name']}"
+
+    def key(frames):
+        frames = [f for f in frames if f.get("filename") and not f["filename"].startswith("<")]
+        if not frames:
+            return "(no Python frame)"
+        ours = next((f for f in frames if any(k in f["filename"] for k in
+                                               ("siren_ns", "nerfstudio", "gsplat", "scripts"))), None)
+        inner = where(frames[0])
+        return inner if ours is None or ours is frames[0] else f"{inner} <- {where(ours)}"
+
+    sizes, counts = defaultdict(int), defaultdict(int)
+    for e in live.values():
+        k = key(e.get("frames", []))
+        sizes[k] += e["size"]
+        counts[k] += 1
+    rows = sorted(sizes, key=lambda k: -sizes[k])
+    return {"events": len(trace), "base_mib": base / MIB, "peak_mib": peak / MIB,
+            "base_alive_at_peak_mib": (base - freed_before) / MIB,
+            "window_alive_at_peak_mib": sum(sizes.values()) / MIB,
+            "at_peak": [{"mib": sizes[k] / MIB, "blocks": counts[k], "where": k} for k in rows[:top]]}
+
+
 def worker(args) -> dict:
     """Train one method in this process; return its measurements."""
     import torch
@@ -249,9 +338,21 @@ def worker(args) -> dict:
     prof_from = args.iters - n_prof
     sync_from = prof_from - n_sync
     diag = Diagnostics(args, sync_from, prof_from) if (n_prof or n_sync) else None
+    n_mem = args.memory_steps if cuda else 0
+    mem_from = (args.memory_from if args.memory_from >= 0 else sync_from - n_mem) if n_mem else BIG
+    untimed = set(range(sync_from, args.iters)) | set(range(mem_from, mem_from + n_mem))
+    step_peak: dict[int, int] = {}
+    mem: dict = {"gap_peak": 0}
 
     def begin(step: int) -> None:
         _sync(device)
+        if cuda:
+            mem["gap_peak"] = max(mem["gap_peak"], torch.cuda.max_memory_allocated())  # since the last step
+            torch.cuda.reset_peak_memory_stats()
+            if step == mem_from:
+                mem["breakdown"] = memory_breakdown(trainer)
+                mem["base"] = torch.cuda.memory_allocated()
+                torch.cuda.memory._record_memory_history(max_entries=500_000, stacks="python")
         if diag:
             diag.begin(step)
         starts[step] = time.perf_counter()
@@ -261,6 +362,13 @@ def worker(args) -> dict:
         iter_s[step] = time.perf_counter() - starts[step]
         if diag:
             diag.end(step)
+        if cuda:
+            step_peak[step] = torch.cuda.max_memory_allocated()
+            if step == mem_from + n_mem - 1:
+                snap = torch.cuda.memory._snapshot()
+                torch.cuda.memory._record_memory_history(enabled=None)
+                mem["window"] = {"steps": [mem_from, step], **analyse_memory_history(snap, mem["base"]),
+                                 "breakdown_at_start": mem.pop("breakdown")}
         counts[step] = trainer.pipeline.model.num_points
         if args.progress and (step + 1) % args.progress == 0:
             print(f"  [{args.worker}] step {step + 1}/{args.iters}: {iter_s[step] * 1e3:.2f} ms, "
@@ -274,8 +382,17 @@ def worker(args) -> dict:
     trainer.train()
     _sync(device)
     train_s = time.perf_counter() - t1
+    peak_train = None
+    if cuda:
+        after_loop = torch.cuda.max_memory_allocated()  # after the last step: the final checkpoint's save
+        peak_train = max([after_loop, mem["gap_peak"], *step_peak.values()])
+        top_steps = sorted(step_peak, key=lambda s: -step_peak[s])[:8]
+        memory = {"peak_after_loop_mib": after_loop / MIB, "peak_between_steps_mib": mem["gap_peak"] / MIB,
+                  "peak_steps_mib_max": max(step_peak.values()) / MIB,
+                  "top_steps": [{"step": s, "peak_mib": step_peak[s] / MIB} for s in top_steps],
+                  "end": memory_breakdown(trainer), "reserved_end_mib": torch.cuda.memory_reserved() / MIB}
 
-    steps = sorted(s for s in iter_s if s < sync_from)  # diagnosed steps are not timed
+    steps = sorted(s for s in iter_s if s not in untimed)  # diagnosed steps are not timed
     warmup = args.warmup if any(s >= args.warmup for s in steps) else 0  # tiny dry runs: time every step
     timed = [s for s in steps if s >= warmup]
     ms = [iter_s[s] * 1e3 for s in timed]
@@ -287,8 +404,19 @@ def worker(args) -> dict:
         if w:
             windows[f"{lo}-{min(lo + args.window, args.iters) - 1}"] = {
                 "mean_ms": statistics.fmean(w), "gaussians_end": counts[min(lo + args.window, args.iters) - 1]
-                if (min(lo + args.window, args.iters) - 1) in counts else None}
+                if (min(lo + args.window, args.iters) - 1) in counts else None,
+                "peak_mib": max((step_peak[s] for s in range(lo, lo + args.window) if s in step_peak),
+                                default=0) / MIB}
     model = trainer.pipeline.model
+    # splatfacto densifies from step warmup_length on (every refine_every steps): the two phases apart
+    densify_from = getattr(model.config, "warmup_length", None)
+    phases = None
+    if densify_from is not None:
+        pre = [iter_s[s] * 1e3 for s in timed if s < densify_from]
+        post = [iter_s[s] * 1e3 for s in timed if s >= densify_from]
+        phases = {"densify_from": densify_from, "before_ms": statistics.fmean(pre) if pre else None,
+                  "before_steps": len(pre), "during_ms": statistics.fmean(post) if post else None,
+                  "during_steps": len(post)}
     result = {
         "method": args.worker,
         "device": device,
@@ -302,10 +430,11 @@ def worker(args) -> dict:
         "iter_ms_max": max(ms),
         "loop_ms_mean": statistics.fmean(loop_ms) if loop_ms else None,
         "windows": windows,
+        "phases": phases,
         "setup_s": setup_s,
         "train_s": train_s,
         "peak_setup_mib": peak_setup / 2**20,
-        "peak_train_mib": (torch.cuda.max_memory_allocated() / 2**20) if device == "cuda" else None,
+        "peak_train_mib": None if peak_train is None else peak_train / MIB,
         "gaussians_start": n_start,
         "gaussians_end": model.num_points,
         "gaussians_mean_timed": statistics.fmean(counts[s] for s in timed),
@@ -319,8 +448,15 @@ def worker(args) -> dict:
         result["feature_dim"] = model.feature_dim
         result["semantic_cuda_graphs"] = len(model.__dict__.get("_semantic_graphs", {}))
         result["semantic_cuda_graph_failed"] = bool(model.__dict__.get("_semantic_graph_failed"))
-    if diag:
-        result["diagnostics"] = diag.summary()
+    if diag or cuda:
+        result["diagnostics"] = diag.summary() if diag else {}
+    if cuda:
+        result["diagnostics"]["memory"] = memory
+        if "window" in mem:
+            result["diagnostics"]["memory_window"] = mem["window"]
+            if args.profile_dir is not None:
+                args.profile_dir.mkdir(parents=True, exist_ok=True)
+                (args.profile_dir / f"memory_{args.worker}{args.tag}.txt").write_text(memory_table(result))
     try:
         from torch._dynamo.utils import counters
 
@@ -334,6 +470,27 @@ def worker(args) -> dict:
         tops = sorted({m.split(".")[0] for m in list(sys.modules)})
         result["distributions"] = sorted({d for m in tops for d in pd.get(m, [])}, key=str.lower)
     return result
+
+
+def memory_table(r: dict) -> str:
+    """A text summary of a result's memory diagnostics."""
+    m, w = r["diagnostics"]["memory"], r["diagnostics"].get("memory_window")
+    lines = [f"{r['method']} {r.get('model_overrides', '')}: peak {r['peak_train_mib']:.1f} MiB (steps: "
+             f"{m['peak_steps_mib_max']:.1f}, between steps {m['peak_between_steps_mib']:.1f}, after the loop "
+             f"{m['peak_after_loop_mib']:.1f}); highest steps " +
+             ", ".join(f"{t['step']}: {t['peak_mib']:.1f}" for t in m["top_steps"])]
+    for label, b in (("at the end", m["end"]),) + ((("at the window's start", w["breakdown_at_start"]),) if w else ()):
+        lines.append(f"allocated {label}: {b['allocated']:.1f} MiB; other {b['other']:.1f}; data " +
+                     ", ".join(f"{k} {v:.1f}" for k, v in b["data"].items()))
+        for g, row in sorted(b["groups"].items(), key=lambda kv: -sum(kv[1].values())):
+            if sum(row.values()) > 0.05:
+                lines.append(f"  {g:22s} param {row['param']:8.1f}  grad {row['grad']:8.1f}  state {row['state']:8.1f}")
+    if w:
+        lines.append(f"window steps {w['steps']}: peak {w['peak_mib']:.1f} MiB = from before the window "
+                     f"{w['base_alive_at_peak_mib']:.1f} + allocated inside it {w['window_alive_at_peak_mib']:.1f}")
+        for row in w["at_peak"]:
+            lines.append(f"  {row['mib']:8.2f} MiB {row['blocks']:5d} blocks  {row['where']}")
+    return "\n".join(lines) + "\n"
 
 
 def table(results: list[dict]) -> str:
@@ -379,6 +536,9 @@ def main() -> None:
     p.add_argument("--profile", type=int, default=0, help="torch.profiler over the last this many steps")
     p.add_argument("--profile-dir", type=Path, default=None, help="where profile tables (and traces) go")
     p.add_argument("--trace", action="store_true", help="also write a gzipped Chrome trace of the profile")
+    p.add_argument("--memory-steps", type=int, default=0, help="record the allocator's history over this many steps (CUDA)")
+    p.add_argument("--memory-from", type=int, default=-1,
+                   help="first of those steps (default: just before the sync-counted steps)")
     p.add_argument("--tag", default="", help="suffix for profile file names")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--progress", type=int, default=100, help="print every this many steps (0: never)")
@@ -421,7 +581,8 @@ def main() -> None:
                 cmd += ["--set", kv]
             for kv in args.opt:
                 cmd += ["--opt", kv]
-            cmd += ["--sync-steps", str(args.sync_steps), "--profile", str(args.profile), "--tag", args.tag]
+            cmd += ["--sync-steps", str(args.sync_steps), "--profile", str(args.profile), "--tag", args.tag,
+                    "--memory-steps", str(args.memory_steps), "--memory-from", str(args.memory_from)]
             if args.profile_dir is not None:
                 cmd += ["--profile-dir", str(args.profile_dir.resolve())]
             if args.trace:

@@ -9,11 +9,22 @@
 # Results: $OUT/results.tgz (every JSON and profile table), $OUT/log.txt, $OUT/trace_*.json.gz.
 # RUNS (space-separated names from the list below) picks what runs after the main pair; each is
 # skipped when too little of BUDGET (seconds, default 570) is left for it.
+# ITERS (default 600) steps for the main pair and the variants; ITERS=2000 reaches densification
+# (from step 500), and then "long" is not needed:
+#   ITERS=2000 MEM_FROM=1899 VARIANT_ITERS=600 RUNS="graph_on parity fused" bash scripts/device_semantic_speed.sh
+# (VARIANT_ITERS: the variants' steps; compare them with the pair's windows of the same steps)
+# The main pair also records the allocator's history over MEM_STEPS steps from MEM_FROM (default:
+# just before the diagnosed last steps; 1899 takes in the refinement at step 1900 of a 2000-step run)
+# and writes memory_<method>_pair.txt: what is alive at that window's peak, and by whom.
 set -o pipefail
 T0=$(date +%s)
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 RES=/tmp/res; rm -rf "$RES"; mkdir -p "$RES/prof"
-BUDGET=${BUDGET:-570} ITERS=${ITERS:-600}
+BUDGET=${BUDGET:-570} ITERS=${ITERS:-600} WINDOW=${WINDOW:-100}
+MEM_STEPS=${MEM_STEPS:-3} MEM_FROM=${MEM_FROM:--1}
+VITERS=${VARIANT_ITERS:-$ITERS}  # steps of the variants (fused, graph_on), to compare with the pair's windows
+TIMEOUT=${TIMEOUT:-$((90 + ITERS / 20))}  # per method's subprocess
+PAIR_NEED=$((60 + ITERS / 15)) VARIANT_NEED=$((40 + VITERS / 25))
 RUNS=${RUNS:-"old graph_on parity long"}
 elapsed() { echo $(( $(date +%s) - T0 )); }
 left() { echo $(( BUDGET - $(elapsed) )); }
@@ -28,7 +39,7 @@ bench() {  # bench NAME NEED_S [bench_train.py args...]: one bench_train.py call
   local name=$1 need=$2; shift 2
   if [ "$(left)" -lt "$need" ]; then echo "== skip $name ($(left) s left, needs $need)"; return 0; fi
   echo "== $name at $(elapsed) s"
-  python3 scripts/bench_train.py --data .fox --downscale 4 --iters "$ITERS" --progress 0 \
+  python3 scripts/bench_train.py --data .fox --downscale 4 --iters "$ITERS" --window "$WINDOW" --progress 0 \
     --json "$RES/$name.json" --profile-dir "$RES/prof" --tag "_$name" "$@"
   echo "== $name: exit $? at $(elapsed) s"
   finish  # so that a call cut off at its limit still brings back what was measured
@@ -50,7 +61,8 @@ echo "gsplat compile_s $(( $(date +%s) - t )) (at $(elapsed) s)"
 
 # The main pair, same run: stock splatfacto and ours (defaults), each with 3 sync-counted and
 # 3 profiled steps at the end (left out of the timing).
-bench pair 120 --timeout 150 --sync-steps 3 --profile 3 --trace
+bench pair "$PAIR_NEED" --timeout "$TIMEOUT" --sync-steps 3 --profile 3 --trace \
+  --memory-steps "$MEM_STEPS" --memory-from "$MEM_FROM"
 
 for r in $RUNS; do
   case $r in
@@ -62,11 +74,15 @@ for r in $RUNS; do
         SIREN_PARITY_JSON=$RES/parity.json timeout 120 python3 -m pytest -p no:cacheprovider tests/test_gpu_parity.py tests/test_hashgrid.py -q -o addopts="" 2>&1 | tail -8
         echo "== parity: exit $? at $(elapsed) s"; finish
       else echo "== skip parity"; fi ;;
-    graph_on) bench graph_on 45 --methods semantic-splatfacto --timeout 80 --set semantic_cuda_graph=true --sync-steps 3 --profile 3 ;;
-    nerfstudio_grid) bench nerfstudio_grid 40 --methods semantic-splatfacto --timeout 80 --set field_implementation=nerfstudio ;;
-    every2) bench every2 40 --methods semantic-splatfacto --timeout 80 --set semantic_every=2 ;;
-    log17) bench log17 40 --methods semantic-splatfacto --timeout 80 --set hash_log2_size=17 ;;
-    long) ITERS=2000 bench long 110 --timeout 70 --window 250 ;;
+    fused)  # the semantic field's Adam fused (memory: no temporary square root of the table's second moment)
+      ITERS=$VITERS bench fused "$VARIANT_NEED" --methods semantic-splatfacto --timeout "$TIMEOUT" \
+        --opt semantic_field.fused=true --sync-steps 3 --profile 3 --memory-steps "$MEM_STEPS" ;;
+    graph_on) ITERS=$VITERS bench graph_on "$VARIANT_NEED" --methods semantic-splatfacto --timeout "$TIMEOUT" \
+      --set semantic_cuda_graph=true --sync-steps 3 --profile 3 --memory-steps "$MEM_STEPS" ;;
+    nerfstudio_grid) bench nerfstudio_grid "$VARIANT_NEED" --methods semantic-splatfacto --timeout "$TIMEOUT" --set field_implementation=nerfstudio ;;
+    every2) bench every2 "$VARIANT_NEED" --methods semantic-splatfacto --timeout "$TIMEOUT" --set semantic_every=2 ;;
+    log17) bench log17 "$VARIANT_NEED" --methods semantic-splatfacto --timeout "$TIMEOUT" --set hash_log2_size=17 ;;
+    long) ITERS=2000 bench long 150 --timeout 190 ;;
     *) echo "unknown run $r" ;;
   esac
 done
@@ -90,6 +106,21 @@ for f in sorted(res.glob("*.json")):
         rows.append(f"{f.stem}: FAILED {d['failures']}")
 print("run              method                  mean  median  peakMiB syncs/step  launch/st  GPU ms/st  overrides")
 print("\n".join(rows))
+print()
+print("run              method               iters  before-densify ms (steps)  densifying ms (steps)  Gaussians end  peak MiB")
+for f in sorted(res.glob("*.json")):
+    if f.name == "parity.json":
+        continue
+    for r in json.loads(f.read_text()).get("results", []):
+        ph = r.get("phases") or {}
+        fmt = lambda v: "—" if v is None else f"{v:7.2f}"
+        print(f"{f.stem:16s} {r['method']:20s} {r['iters']:5d}  {fmt(ph.get('before_ms'))} ({ph.get('before_steps')})"
+              f"        {fmt(ph.get('during_ms'))} ({ph.get('during_steps')})      {r['gaussians_end']:8d}  {r['peak_train_mib']:7.1f}")
+        print("   windows: " + "  ".join(f"{k} {w['mean_ms']:.2f}ms/{w.get('peak_mib', 0):.0f}MiB" for k, w in r["windows"].items()))
+for f in sorted((res / "prof").glob("memory_*.txt")):
+    print(f"--- {f.name}"); print(f.read_text())
+if (res / "parity.json").is_file():
+    print("--- parity.json"); print((res / "parity.json").read_text())
 EOF
 echo "total $(elapsed) s"
 }

@@ -99,8 +99,10 @@ def test_hash_grid_cuda_matches_cpu():
     enc = enc.cuda()
     out = enc(x.cuda())
     (out * up.cuda()).sum().backward()
-    assert _rel(out.detach().cpu(), cpu_out) < 1e-6
-    assert _rel(enc.hash_table.grad.cpu(), cpu_grad) < 1e-5
+    rec = {"out_rel": _rel(out.detach().cpu(), cpu_out), "grad_rel": _rel(enc.hash_table.grad.cpu(), cpu_grad)}
+    _RESULTS["hash_grid_cuda_vs_cpu"] = rec
+    assert rec["out_rel"] < 1e-6
+    assert rec["grad_rel"] < 1e-5
 
 
 def test_cuda_graphed_semantic_loss_matches_eager_and_never_syncs():
@@ -127,6 +129,7 @@ def test_cuda_graphed_semantic_loss_matches_eager_and_never_syncs():
     models = [namespace(eager_field, False), namespace(graph_field, True)]
     opts = [torch.optim.Adam(m.semantic_field.parameters(), lr=1e-2, eps=1e-15) for m in models]
     g = torch.Generator(device="cuda").manual_seed(3)
+    loss_rel = []
     for step in range(6):
         pts = torch.randn(4096, 3, device="cuda", generator=g) * 1.5
         tgt = torch.nn.functional.normalize(torch.randn(4096, 64, device="cuda", generator=g), dim=-1)
@@ -143,10 +146,12 @@ def test_cuda_graphed_semantic_loss_matches_eager_and_never_syncs():
             finally:
                 torch.cuda.set_sync_debug_mode(0)
             losses.append(torch.stack((l2, cos)).detach())
-        assert _rel(losses[1], losses[0]) < 1e-4, (step, losses)
+        loss_rel.append(_rel(losses[1], losses[0]))
+        assert loss_rel[-1] < 1e-4, (step, losses)
     assert len(graph_field.__dict__.get("_semantic_graphs", {})) == 0  # graphs live on the model, not the field
     assert len(models[1].__dict__["_semantic_graphs"]) == 1
     # (Atomic adds into the table's gradient sum in a varying order, and Adam with eps 1e-15 turns
     # round-off-sized gradients into full steps: parameters agree closely, not bit for bit.)
-    for a, b in zip(eager_field.parameters(), graph_field.parameters()):
-        assert _rel(b.detach(), a.detach()) < 2e-3
+    param_rel = [_rel(b.detach(), a.detach()) for a, b in zip(eager_field.parameters(), graph_field.parameters())]
+    _RESULTS["cuda_graph_vs_eager"] = {"loss_rel_max": max(loss_rel), "param_rel_max": max(param_rel)}
+    assert max(param_rel) < 2e-3

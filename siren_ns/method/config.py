@@ -3,6 +3,9 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Type
+
 import torch
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
@@ -18,13 +21,33 @@ from siren_ns.io.nerfstudio_run import register_safe_globals
 
 MAX_STEPS = 30000
 
+
+@dataclass
+class AdamConfig(AdamOptimizerConfig):
+    """nerfstudio's Adam config plus torch's fused implementation."""
+
+    _target: Type = torch.optim.Adam
+    fused: bool = False
+    """Where every parameter is on CUDA, update them all in one fused kernel per step: no temporary
+    copy of the second moment's square root (for the semantic field's hash table, as large as the
+    table), and fewer launches. Ignored elsewhere."""
+
+    def setup(self, params) -> torch.optim.Optimizer:
+        kwargs = vars(self).copy()
+        kwargs.pop("_target")
+        kwargs.pop("max_norm")
+        params = list(params)
+        kwargs["fused"] = bool(self.fused) and all(p.is_cuda for p in params)
+        return self._target(params, **kwargs)
+
 register_safe_globals()  # so that ns-viewer / ns-export load checkpoints under torch's weights_only default
 
 
-def _adam(lr: float, final: float | None = None, warmup: int = 0):
+def _adam(lr: float, final: float | None = None, warmup: int = 0, fused: bool | None = None):
     scheduler = None if final is None else ExponentialDecaySchedulerConfig(
         lr_final=final, max_steps=MAX_STEPS, warmup_steps=warmup, lr_pre_warmup=0)
-    return {"optimizer": AdamOptimizerConfig(lr=lr, eps=1e-15), "scheduler": scheduler}
+    optimizer = AdamOptimizerConfig(lr=lr, eps=1e-15) if fused is None else AdamConfig(lr=lr, eps=1e-15, fused=fused)
+    return {"optimizer": optimizer, "scheduler": scheduler}
 
 
 def semantic_splatfacto_config() -> TrainerConfig:
@@ -53,7 +76,7 @@ def semantic_splatfacto_config() -> TrainerConfig:
             "quats": _adam(0.001),
             "camera_opt": _adam(1e-4, 5e-7, warmup=1000),
             "bilateral_grid": _adam(2e-3, 1e-4, warmup=1000),
-            "semantic_field": _adam(1e-2, 1e-3),
+            "semantic_field": _adam(1e-2, 1e-3, fused=False),
             # Baked features are not trained, but gsplat's densification updates every Gaussian
             # attribute through its optimizer, so they get one that never steps (no gradient).
             "semantic_features": _adam(0.0),
