@@ -298,3 +298,21 @@ def test_pooled_correspondences_are_tried_when_no_route_is_trusted_alone():
     assert set(res.routes) == {"semantic", "geometric", "union"} and not res.trusted
     assert res.routes["union"]["counts"]["matched_pairs"] == (res.routes["semantic"]["counts"]["matched_pairs"]
                                                                + res.routes["geometric"]["counts"]["matched_pairs"])
+
+
+def test_support_on_one_plane_is_not_trusted():
+    """A disjoint easy pair once slid along its floor was trusted: all its agreeing pairs lay on the floor."""
+    from siren_ns.registration.pipeline import _depth_verdict
+    from siren_ns.render.view_planning import principal_frame
+
+    pair = _small("easy", 0)
+    T, ext = pair.T_target_source, pair.target.robust_extent()
+    focus = T.apply(pair.source.means[pair.source_in_overlap].double())
+    ok, _ = _depth_verdict(pair.source, pair.target, T, ext, focus, CoarseConfig(), {})
+    assert ok
+    _, axes, _, _ = principal_frame(focus)
+    c, n = focus.mean(0), axes[:, 2]
+    flat = focus - ((focus - c) @ n)[:, None] * n
+    stats = {}
+    ok, why = _depth_verdict(pair.source, pair.target, T, ext, flat, CoarseConfig(), stats)
+    assert not ok and "one plane" in why and stats["inlier_thickness"] < 1e-3

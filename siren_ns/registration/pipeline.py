@@ -228,7 +228,11 @@ def _support_verdict(stats: dict, cfg: CoarseConfig) -> tuple[bool, str]:
 def _depth_verdict(source, target, T, ext_t, inlier_points, cfg: CoarseConfig, stats: dict) -> tuple[bool, str]:
     da = depth_agreement(source, target, T, inlier_points, cfg.verify, ext_t)
     stats.update(depth_agreement=da.agreement, depth_pixels=da.pixels, depth_shared_coverage=da.shared_coverage,
-                 depth_median_difference=da.median_difference, depth_views=da.views)
+                 depth_median_difference=da.median_difference, depth_views=da.views, inlier_thickness=da.thickness)
+    if da.thickness < cfg.verify.min_thickness:
+        return False, (f"the agreeing correspondences lie on one plane ({da.thickness:.2%} of the extent thick, at "
+                       f"least {cfg.verify.min_thickness:.0%} needed): rotations about it and shifts along it are "
+                       f"not determined")
     if da.pixels < cfg.verify.min_pixels:
         return False, (f"the two maps draw only {da.pixels} common pixels in {da.views} views of the overlap (at "
                        f"least {cfg.verify.min_pixels} needed): too little overlap to check")

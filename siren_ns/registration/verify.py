@@ -52,6 +52,10 @@ class VerifyConfig:
     something in front of it still count."""
     plane_fraction: float = 0.2
     """A plane is dominant when at least this fraction of the target's Gaussians in the overlap lie on it."""
+    min_thickness: float = 0.01
+    """The agreeing correspondences must not all lie on one plane: their spread across their flattest
+    direction (2–98 % range) must be at least this fraction of the target's extent. A plane leaves rotations
+    about its normal and shifts along it undetermined."""
     min_agreement: float = 0.3
     """A result is trusted only if at least this fraction of the pixels drawn by both maps agree in depth.
     Measured (scripts/calibrate_trust.py): correct results 0.43 on the real fox pair (maps trained 400 CPU
@@ -67,6 +71,8 @@ class DepthAgreement:
     """Pixels drawn by both maps, over all views."""
     shared_coverage: float
     """Pixels drawn by both over pixels drawn by either: how much of what the views see both maps hold."""
+    thickness: float
+    """Spread of `focus` across its flattest direction, as a fraction of the target's extent."""
     median_difference: float
     """Median depth difference over the pixels drawn by both, as a fraction of the target's extent."""
     views: int
@@ -125,13 +131,14 @@ def depth_agreement(source: GaussianMap, target: GaussianMap, T_target_source: S
     """Render both maps (the source moved by T) from views around `focus` [P, 3] (target-frame points of the
     overlap: the agreeing correspondences' target ends) and compare their depths."""
     if len(focus) < 10:
-        return DepthAgreement(float("nan"), 0, 0.0, float("nan"), 0)
+        return DepthAgreement(float("nan"), 0, 0.0, 0.0, float("nan"), 0)
     cams, centre, R, lo, hi = overlap_views(focus.double(), cfg)
+    thickness = float(hi[2] - lo[2]) / cfg.enlarge / target_extent
     opaque = lambda m: m.select(m.opacities >= cfg.min_opacity).without_features()  # noqa: E731
     moved = opaque(_crop(source.transformed(T_target_source), centre, R, lo, hi))
     tgt = opaque(_crop(target, centre, R, lo, hi))
     if len(moved) == 0 or len(tgt) == 0:
-        return DepthAgreement(float("nan"), 0, 0.0, float("nan"), len(cams))
+        return DepthAgreement(float("nan"), 0, 0.0, thickness, float("nan"), len(cams))
     tol = cfg.depth_tolerance * target_extent
     with torch.no_grad():
         a, b = render_map(tgt, cams), render_map(moved, cams)
@@ -146,5 +153,5 @@ def depth_agreement(source: GaussianMap, target: GaussianMap, T_target_source: S
     n = int(both.sum())
     diff = (da - db).abs()[both]
     return DepthAgreement(float((diff < tol).sum()) / n if n else float("nan"), n,
-                          n / max(int(either.sum()), 1),
+                          n / max(int(either.sum()), 1), thickness,
                           float(diff.median()) / target_extent if n else float("nan"), len(cams))
