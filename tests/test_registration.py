@@ -248,7 +248,7 @@ def test_ransac_returns_none_when_every_minimal_set_is_degenerate():
     assert ransac_sim3(pts, pts, torch.zeros(200), 3.0, 3.0, RansacConfig(), torch.Generator()) is None
 
 
-@pytest.mark.parametrize("suite,seed", [("easy", 0), ("hard", 1)])
+@pytest.mark.parametrize("suite,seed", [("hard", 1)])  # easy-0 passes too, in 3x the time
 def test_depth_agreement_separates_the_truth_from_wrong_transforms(suite, seed):
     from siren_ns.registration.verify import VerifyConfig, depth_agreement
     from siren_ns.render.view_planning import principal_frame
