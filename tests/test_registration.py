@@ -298,6 +298,14 @@ def test_pooled_correspondences_are_tried_when_no_route_is_trusted_alone():
     assert set(res.routes) == {"semantic", "geometric", "union"} and not res.trusted
     assert res.routes["union"]["counts"]["matched_pairs"] == (res.routes["semantic"]["counts"]["matched_pairs"]
                                                                + res.routes["geometric"]["counts"]["matched_pairs"])
+    from siren_ns.registration.report import report_markdown
+
+    union = res.routes["union"]  # a pooled winner once broke report.md (it has no selection counts)
+    doc = {"source": "b.ply", "target": "a.ply", "trusted": False, "reason": union["reason"], "rule": res.rule,
+           "route": "union", "T_target_source": union["T_target_source"], "support": union["support"],
+           "counts": {**res.counts, **union["counts"]}, "routes": res.routes, "seconds": res.seconds, "pictures": []}
+    doc["counts"].pop("selected", None)
+    assert "union" in report_markdown("t", [doc], {"gaussians": 1, "config": "c", "ply": "p"})
 
 
 def test_support_on_one_plane_is_not_trusted():

@@ -45,9 +45,10 @@ def report_markdown(title: str, pairs: list[dict], fused_info: dict) -> str:
         T = p["T_target_source"]
         lines.append(f"- scale {T['scale']:.6g}, translation {['%.4g' % v for v in T['translation']]}")
         c, s = p["counts"], p["support"]
+        sel = c.get("selected")  # the pooled (union) route selects nothing of its own
         lines.append(f"- Gaussians: source {c['gaussians']['source']:,}, target {c['gaussians']['target']:,}; "
-                     f"selected {c['selected']['source']:,} / {c['selected']['target']:,}; "
-                     f"pairs {c['matched_pairs']:,}; inliers {c['inlier_pairs']:,} "
+                     + (f"selected {sel['source']:,} / {sel['target']:,}; " if sel else "")
+                     + f"pairs {c['matched_pairs']:,}; inliers {c['inlier_pairs']:,} "
                      f"({s['inlier_fraction']:.1%}, covering {s['coverage_voxels']} voxels, "
                      f"{s['coverage_fraction']:.0%} of those matched)")
         if s.get("depth_pixels"):
