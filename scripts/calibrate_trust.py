@@ -6,7 +6,7 @@ evaluated at the true transform and at wrong ones: the truth rotated about the o
 degrees up to 180°, shifted by fractions of the target's extent, scaled, and the source map mirrored.
 
     .venv/bin/python scripts/calibrate_trust.py --suites easy hard --seeds 3 --json bench_out/trust.json
-    .venv/bin/python scripts/calibrate_trust.py --fox-pairs bench_out/fox_pairs/pair.json ...
+    .venv/bin/python scripts/calibrate_trust.py --fox-pairs bench_out/fox_pairs/split/pair.json --lifted
 
 A wrong transform is one with RE ≥ 1° or TE ≥ 1 % (the benchmarks' failure); the output says, per signal,
 the range over correct and over wrong transforms, so the thresholds' margins can be read off.
