@@ -45,7 +45,10 @@ OURS = {
     "semantic": CoarseConfig(route="semantic"),
     "geometric": CoarseConfig(route="geometric"),
     "lifted (auto)": CoarseConfig(),
+    "both lifted (auto)": CoarseConfig(),
 }
+"""'lifted': the source's plain .ply lifted, the target's baked features; 'both lifted': both maps' features
+dropped and lifted (what `ns-siren-register` does when any map of a run has none)."""
 
 
 def _errors(T, T_true, source, target) -> dict:
@@ -55,7 +58,7 @@ def _errors(T, T_true, source, target) -> dict:
             "SE_pct": metrics.scale_error_pct(T, T_true)}
 
 
-def run_pair(path: Path) -> list[dict]:
+def run_pair(path: Path, methods: tuple[str, ...] = (), open3d: bool = True) -> list[dict]:
     pair = read_pair(path)
     source, target = read_map(pair.source_config), read_map(pair.target_config)
     M_s, M_t = (model_from_data(m.extra["dataparser_transforms"]) for m in (source, target))
@@ -63,16 +66,21 @@ def run_pair(path: Path) -> list[dict]:
     rows = []
     for name, cfg in OURS.items():
         src, extra = source, {}
-        if name.startswith("lifted"):
+        if methods and name not in methods:
+            continue
+        tgt = target
+        if "lifted" in name:
             if pair.source_plain_ply is None:
                 continue
             t0 = time.perf_counter()
-            plain = read_map(pair.source_plain_ply)
-            src = lift_features(plain, dataclasses.replace(LiftConfig(), encoder=target.encoder))
+            lift = dataclasses.replace(LiftConfig(), encoder=target.encoder)
+            src = lift_features(read_map(pair.source_plain_ply), lift)
+            if name.startswith("both"):
+                tgt = lift_features(target.without_features(), lift)
             extra["lift_seconds"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         try:
-            res = register_pair(src, target, cfg)
+            res = register_pair(src, tgt, cfg)
         except RegistrationError as e:
             rows.append({"pair": pair.root.name, "method": name, "error": str(e), **extra})
             print(json.dumps(rows[-1]), flush=True)
@@ -83,6 +91,8 @@ def run_pair(path: Path) -> list[dict]:
                      "routes": {k: {"trusted": v["trusted"], "support": v["support"]} for k, v in res.routes.items()},
                      **extra})
         print(json.dumps({k: v for k, v in rows[-1].items() if k != "routes"}, default=str), flush=True)
+    if not open3d:
+        return rows
     from siren_ns.bench.baselines import CLASSICAL_PIPELINE, run_open3d_baselines
 
     clouds = [(m.means.double().numpy(), sh_to_rgb(m.sh_dc).clamp(0, 1).double().numpy()) for m in (source, target)]
@@ -119,11 +129,13 @@ def main() -> None:
     ap.add_argument("pairs", nargs="+", type=Path, help="pair folders (or pair.json files)")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--markdown", type=Path)
+    ap.add_argument("--methods", nargs="+", default=(), help=f"a subset of {list(OURS)} (default: all)")
+    ap.add_argument("--no-open3d", action="store_true", help="leave out Open3D's classical pipeline")
     args = ap.parse_args()
     cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                 if ln.startswith("model name")), "?")
     machine = f"{cpu}, {torch.get_num_threads()} torch threads"
-    rows = [r for p in args.pairs for r in run_pair(p)]
+    rows = [r for p in args.pairs for r in run_pair(p, tuple(args.methods), not args.no_open3d)]
     md = markdown(rows, machine)
     print(md)
     if args.json:

@@ -1,24 +1,34 @@
 """Features for maps that have none (plain splatfacto runs, most .ply files): render views planned from the
-map itself, encode them, and give each Gaussian the mean feature at its centre over the views that see it."""
+map itself, encode them, and give each Gaussian the average of the 2D features of the pixels it renders into,
+weighted by its alpha-blending weights there (the learning-free uplifting of LUDVIG, Marrie et al.):
+
+    f_i = Σ_views Σ_pixels w_ip F(p) / Σ_views Σ_pixels w_ip,   w_ip = α_i(p) T_i(p).
+
+Rendered per-Gaussian channels X are Σ_i w_ip X_i at pixel p, so Σ_p w_ip F(p) is the gradient of
+Σ_p ⟨F(p), rendered(p)⟩ with respect to X: one backward pass of a feature render, on gsplat as on our CPU
+compositor, with the normaliser Σ_p w_ip as one more channel (F = 1). The RGB the encoder sees comes from the
+same render (X = 0 adds nothing to it).
+"""
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, replace
-from typing import Callable
+from typing import Callable, Literal, Optional
 
 import torch
 from torch import Tensor
 
 from siren_ns.gaussians import GaussianMap
-from siren_ns.render import PinholeCameras, render_map
-from siren_ns.render.view_planning import plan_views
-from siren_ns.semantics import get_encoder, sample_features
+from siren_ns.render import PinholeCameras, rasterize
+from siren_ns.render.view_planning import content_length, image_size_for_length, plan_views
+from siren_ns.semantics import get_encoder, upsample
 
 
 @dataclass
 class LiftConfig:
-    """Lifting 2D encoder features onto a map's Gaussians from rendered views."""
+    """Lifting 2D encoder features onto a map's Gaussians from rendered views, weighted by blending weights."""
 
     encoder: str = "xfeat"
     """Encoder of the rendered views (see `siren_ns.semantics.available_encoders`)."""
@@ -26,63 +36,221 @@ class LiftConfig:
     """Views from rings around the map's robust box, looking inwards."""
     inside_views: int = 4
     """Views from the box's centre looking outwards (for room-like maps seen from inside)."""
+    oriented: bool = True
+    """Plan the views in the map's skew-oriented principal frame (`principal_frame(..., oriented=True)`), so that
+    two maps of one place are rendered the same way up; otherwise the eigen-solver's arbitrary axis signs turn
+    one map's views upside down in about half of all pairs, and upright/upside-down descriptors do not match."""
+    planning: Literal["box", "content"] = "box"
+    """Image size of the views: "box", `width` x `height` whatever the map (the views are placed by the map's
+    box, so a map's content is seen at a pixel scale set by its extent); "content", sized so that the map's
+    content length (`content_measure`) spans `length_px` pixels, the same in any map whatever its extent."""
     width: int = 256
-    """Width of the rendered views in pixels."""
+    """Width of the rendered views in pixels ("box" planning; "content" planning keeps its aspect ratio)."""
     height: int = 192
-    """Height of the rendered views in pixels."""
-    depth_tolerance: float = 0.03
-    """A Gaussian is seen by a view when its centre's depth is within this fraction of the rendered depth."""
+    """Height of the rendered views in pixels ("box" planning)."""
+    content_measure: Literal["size", "spacing"] = "size"
+    """Content length of "content" planning: "size", the median footprint radius of the opaque Gaussians;
+    "spacing", the median distance between neighbouring centres."""
+    length_px: float = 1.5
+    """Pixels the content length spans at the depth of the box centre ("content" planning)."""
+    max_side: int = 640
+    """Largest image width of "content" planning (bounds time and memory; beyond it the pixel scale is not held)."""
+    image_scales: tuple[float, ...] = (1.0,)
+    """Pooling over pixel scales: the encoder sees each render resampled by each of these factors, and F(p) is the
+    mean of the results (brought back to the render's pixels). One render per view whatever their number."""
+    rotations: int = 4
+    """Pooling over image rotations: the encoder also sees the render turned by 360°/rotations, 2·360°/rotations,
+    ..., and F(p) is the mean of the features read back at each pixel (1: none; 4: quarter turns). Local
+    descriptors such as XFeat's are not rotation-invariant, and two real maps' views need not share their "up"
+    (the principal axes of the two fox maps are 44° apart); on generated pairs, whose frames agree, 1 matches
+    more pairs, but 4 is what makes real pairs match (`scripts/bench_lift.py`)."""
+    weights_resolution: float = 0.5
+    """Resolution of the weight pass relative to the render the encoder sees. 1: one render gives both the RGB and
+    the weights (exactly Σ_p w_ip F(p) over the render's pixels); below 1, the RGB is rendered alone and the
+    feature pass runs at this fraction of its size, F area-averaged to it (cheaper: the pass costs about in
+    proportion to its pixels, and F is at the encoder's coarser resolution anyway)."""
+    min_weight: float = 1e-3
+    """A Gaussian counts as seen when its blending weights over all views sum to at least this (in pixels);
+    the others take their nearest seen neighbour's feature."""
     time_budget: float = 120.0
     """Stop rendering further views after this many seconds (the views are ordered to cover the map early)."""
 
 
-def _visible_pixels(means: Tensor, cam: PinholeCameras, depth: Tensor, alpha: Tensor, tol: float):
-    """Centres seen by one camera: -> (indices [V], pixel positions [V, 2] (x, y))."""
-    w2c = cam.viewmats[0]
-    x = means @ w2c[:3, :3].T + w2c[:3, 3]
-    z = x[:, 2]
-    uv = x[:, :2] / z.clamp_min(1e-9)[:, None] @ cam.K[0, :2, :2].T + cam.K[0, :2, 2]
-    inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
-    idx = torch.nonzero(inside).squeeze(-1)
-    px = uv[idx].long()
-    d = depth[px[:, 1], px[:, 0]]
-    a = alpha[px[:, 1], px[:, 0]]
-    seen = (a > 0.5) & ((z[idx] - d).abs() <= tol * d)
-    return idx[seen], uv[idx[seen]]
+def weighted_feature_sums(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    sh: Tensor,
+    viewmat: Tensor,
+    K: Tensor,
+    width: int,
+    height: int,
+    features_of: Callable[[Tensor], Tensor],
+    dim: int,
+    sh_degree: Optional[int] = None,
+    backend: str = "auto",
+) -> tuple[Tensor, Tensor, Tensor]:
+    """One view: its RGB, and every Gaussian's sum of the view's 2D features weighted by its blending weights.
+
+    means: [N, 3]; quats: [N, 4] wxyz; scales: [N, 3] (not log); opacities: [N]; sh: [N, K, 3] SH coefficients
+    (or [N, 3] RGB with sh_degree None); viewmat: [4, 4] world-to-camera (OpenCV axes); K: [3, 3];
+    features_of: rgb [H, W, 3] (this view's render, in [0, 1]) -> F [H, W, dim], the 2D feature at each pixel.
+    -> (rgb [H, W, 3], sums [N, dim] = Σ_p w_ip F(p), weights [N] = Σ_p w_ip), w_ip = α_i(p) T_i(p) the weight
+    with which `rasterize` composites Gaussian i into pixel p. One render, one backward pass.
+    """
+    N = means.shape[0]
+    args = [t.detach() for t in (means, quats, scales, opacities, sh)]
+    with torch.enable_grad():
+        X = torch.zeros(N, dim + 1, dtype=means.dtype, device=means.device, requires_grad=True)
+        out = rasterize(*args, viewmat[None], K[None], width, height, sh_degree=sh_degree, features=X, backend=backend)
+        rgb = out.rgb[0].detach().clamp(0, 1)
+        with torch.no_grad():
+            F = features_of(rgb).to(means.dtype)
+            if tuple(F.shape) != (height, width, dim):
+                raise ValueError(f"features_of returned {tuple(F.shape)}, expected {(height, width, dim)}")
+            G = torch.cat((F, F.new_ones(height, width, 1)), -1)
+        (grad,) = torch.autograd.grad(out.features[0], X, grad_outputs=G)
+    return rgb, grad[:, :dim], grad[:, dim]
+
+
+def _turn_grid(H: int, W: int, theta: float, device) -> tuple[Tensor, Tensor]:
+    """grid_sample coordinates [H, W, 2] (align_corners=False) of the points R(theta)·p of an H x W image, p its
+    pixel centres relative to the image centre, and whether they lie inside the image [H, W]."""
+    y, x = torch.meshgrid(torch.arange(H, device=device) + 0.5 - H / 2, torch.arange(W, device=device) + 0.5 - W / 2,
+                          indexing="ij")
+    c, s = math.cos(theta), math.sin(theta)
+    gx, gy = (c * x - s * y) / (W / 2), (s * x + c * y) / (H / 2)
+    return torch.stack((gx, gy), -1), (gx.abs() < 1) & (gy.abs() < 1)
+
+
+def pooled_features(encoder, rgb: Tensor, image_scales=(1.0,), rotations: int = 1) -> Tensor:
+    """The encoder's features of one render at each of its pixels, pooled over resampled and turned copies.
+
+    rgb: [H, W, 3] in [0, 1] -> [H, W, D] unit features: the normalised sum over factors s in `image_scales` and
+    turns θ_k = 2πk / rotations of the encoder's features of the render resampled by s and turned by θ_k, read back
+    at each pixel's turned position (bilinear; `upsample` for quarter turns, which are exact). A turned copy
+    that is not a quarter turn keeps its canvas: pixels it turns out of the image take no part."""
+    if rotations < 1:
+        raise ValueError(f"rotations must be at least 1, got {rotations}")
+    H, W = rgb.shape[:2]
+    acc = None
+    for s in image_scales:
+        img = rgb
+        if s != 1.0:
+            size = (max(8, round(H * s)), max(8, round(W * s)))
+            img = torch.nn.functional.interpolate(rgb.permute(2, 0, 1)[None], size, mode="bilinear",
+                                                  align_corners=False, antialias=s < 1)[0].permute(1, 2, 0)
+        for k in range(rotations):
+            quarter = 4 * k / rotations
+            if quarter == int(quarter):
+                q = int(quarter)
+                f = encoder.encode(torch.rot90(img, q, dims=(0, 1))[None].contiguous())[0]
+                f = upsample(torch.rot90(f, -q, dims=(0, 1)).contiguous(), H, W)
+            else:
+                theta = 2 * math.pi * k / rotations
+                h, w = img.shape[:2]
+                grid, _ = _turn_grid(h, w, -theta, img.device)  # the turned copy's pixel p shows R(-θ)p
+                turned = torch.nn.functional.grid_sample(img.permute(2, 0, 1)[None], grid[None], mode="bilinear",
+                                                         padding_mode="zeros", align_corners=False)
+                fm = encoder.encode(turned[0].permute(1, 2, 0)[None].contiguous())[0]  # [h', w', D]
+                grid, inside = _turn_grid(H, W, theta, img.device)  # pixel p of the render lies at R(θ)p there
+                f = torch.nn.functional.grid_sample(fm.permute(2, 0, 1)[None].float(), grid[None], mode="bilinear",
+                                                    padding_mode="border", align_corners=False)[0].permute(1, 2, 0)
+                f = torch.nn.functional.normalize(f, dim=-1) * inside[..., None]
+            acc = f if acc is None else acc + f
+    return torch.nn.functional.normalize(acc, dim=-1)
+
+
+def lift_views(gmap: GaussianMap, cfg: LiftConfig) -> PinholeCameras:
+    """The views lifting renders, in order (interleaved, so that any prefix covers the map evenly)."""
+    if cfg.planning == "box":
+        width, height, focal = cfg.width, cfg.height, None
+    elif cfg.planning == "content":
+        width, height, focal = image_size_for_length(gmap, content_length(gmap, cfg.content_measure), cfg.length_px,
+                                                     aspect=cfg.height / cfg.width, max_side=cfg.max_side)
+    else:
+        raise ValueError(f"unknown view planning {cfg.planning!r}: expected 'box' or 'content'")
+    cams = plan_views(gmap, cfg.outside_views, cfg.inside_views, width, height, oriented=cfg.oriented)
+    if focal is not None:
+        cams.K[:, 0, 0] = cams.K[:, 1, 1] = focal
+    return cams
+
+
+def lift_sums(gmap: GaussianMap, cfg: LiftConfig, progress: Callable[[int, int], None] = lambda i, n: None,
+              device: str = "cpu") -> tuple[Tensor, Tensor, dict]:
+    """Σ over the views of `lift_views` of `weighted_feature_sums`, within `cfg.time_budget`.
+    -> (sums [N, D], weights [N], stats: encoder name, views rendered, image sizes, seconds)"""
+    encoder = get_encoder(cfg.encoder)
+    views = lift_views(gmap, cfg)
+    work = gmap.detach().to(device)
+    means, quats, scales, opac, sh = work.means.float(), work.quats.float(), work.scales.float(), work.opacities.float(), work.sh.float()
+    sums = torch.zeros(len(gmap), encoder.dim, device=device)
+    weights = torch.zeros(len(gmap), device=device)
+    t0 = time.perf_counter()
+    done = 0
+    W, H = views.width, views.height
+    for i in range(len(views)):
+        if time.perf_counter() - t0 > cfg.time_budget and bool((weights >= cfg.min_weight).any()):
+            break
+        cam = views[i].to(device)
+        vm, K = cam.viewmats[0].float(), cam.K[0].float()
+        if cfg.weights_resolution == 1.0:
+            def features_of(rgb: Tensor) -> Tensor:
+                return pooled_features(encoder, rgb, cfg.image_scales, cfg.rotations)
+
+            _, s, w = weighted_feature_sums(means, quats, scales, opac, sh, vm, K, W, H, features_of, encoder.dim,
+                                            sh_degree=work.sh_degree)
+        else:
+            with torch.no_grad():
+                rgb = rasterize(means, quats, scales, opac, sh, vm[None], K[None], W, H, sh_degree=work.sh_degree).rgb[0]
+                F = pooled_features(encoder, rgb.clamp(0, 1), cfg.image_scales, cfg.rotations)
+            w_, h_ = max(8, round(W * cfg.weights_resolution)), max(8, round(H * cfg.weights_resolution))
+            K_ = K.clone()
+            K_[0] *= w_ / W
+            K_[1] *= h_ / H
+            F_ = torch.nn.functional.interpolate(F.permute(2, 0, 1)[None], (h_, w_), mode="area")[0].permute(1, 2, 0)
+            F_ = torch.nn.functional.normalize(F_, dim=-1)
+            _, s, w = weighted_feature_sums(means, quats, scales, opac, sh, vm, K_, w_, h_, lambda _: F_, encoder.dim,
+                                            sh_degree=work.sh_degree)
+        sums += s
+        weights += w
+        done += 1
+        progress(done, len(views))
+    stats = {"encoder": encoder.name, "views": done, "planned_views": len(views), "image_size": [W, H],
+             "seconds": time.perf_counter() - t0}
+    return sums, weights, stats
+
+
+def features_from_sums(means: Tensor, sums: Tensor, weights: Tensor, min_weight: float) -> tuple[Tensor, Tensor]:
+    """Unit features from weighted sums; Gaussians whose weights sum below `min_weight` take their nearest seen
+    neighbour's. means: [N, 3]; sums: [N, D]; weights: [N] -> (features [N, D] float32, seen [N] bool).
+    Raises ValueError when no Gaussian was seen."""
+    seen = weights >= min_weight
+    if not seen.any():
+        raise ValueError("no Gaussian was visible in any planned view")
+    feats = sums / weights.clamp_min(1e-12)[:, None]
+    if not seen.all():
+        from scipy.spatial import cKDTree
+
+        m = means.detach().double().cpu()
+        _, j = cKDTree(m[seen.cpu()].numpy()).query(m[~seen.cpu()].numpy(), k=1)
+        feats[~seen] = feats[seen][torch.from_numpy(j).to(feats.device)]
+    return torch.nn.functional.normalize(feats, dim=-1), seen
 
 
 def lift_features(gmap: GaussianMap, cfg: LiftConfig, progress: Callable[[int, int], None] = lambda i, n: None,
                   device: str = "cpu") -> GaussianMap:
-    """The map with per-Gaussian features from `cfg.encoder`; Gaussians no view saw take their nearest seen
-    neighbour's feature. Raises ValueError when no Gaussian was seen at all."""
-    encoder = get_encoder(cfg.encoder)
-    cams = plan_views(gmap, cfg.outside_views, cfg.inside_views, cfg.width, cfg.height)
-    work = gmap.to(device)
-    means = work.means.float()
-    total = torch.zeros(len(gmap), encoder.dim, device=device)
-    count = torch.zeros(len(gmap), device=device)
-    t0 = time.perf_counter()
-    for i in range(len(cams)):
-        if time.perf_counter() - t0 > cfg.time_budget and count.gt(0).any():
-            break
-        cam = cams[i].to(device)
-        with torch.no_grad():
-            out = render_map(work, cam)
-            fmap = encoder.encode(out.rgb.clamp(0, 1))[0]
-        idx, uv = _visible_pixels(means, cam, out.depth[0, ..., 0], out.alpha[0, ..., 0], cfg.depth_tolerance)
-        if len(idx):
-            total[idx] += sample_features(fmap, uv, (cam.width, cam.height)).to(total)
-            count[idx] += 1
-        progress(i + 1, len(cams))
-    seen = count > 0
-    if not seen.any():
-        raise ValueError(f"{gmap.source}: no Gaussian was visible in any of the {len(cams)} planned views")
-    feats = total / count.clamp_min(1)[:, None]
-    if not seen.all():
-        from scipy.spatial import cKDTree
-
-        _, j = cKDTree(means[seen].double().cpu().numpy()).query(means[~seen].double().cpu().numpy(), k=1)
-        feats[~seen] = feats[seen][torch.from_numpy(j).to(device)]
-    feats = torch.nn.functional.normalize(feats, dim=-1)
-    extra = dict(gmap.extra, lifted={"views": int(i + 1), "seen_fraction": float(seen.float().mean())})
-    return replace(gmap, features=feats.cpu().half(), encoder=encoder.name, extra=extra)
+    """The map with per-Gaussian unit features (float16) from `cfg.encoder`, each the blending-weighted average
+    of the 2D features of the pixels it renders into over the planned views; Gaussians no view saw take their
+    nearest seen neighbour's feature. progress(i, n) after each view. Raises ValueError when no Gaussian was seen."""
+    sums, weights, stats = lift_sums(gmap, cfg, progress, device)
+    try:
+        feats, seen = features_from_sums(gmap.means.to(device), sums, weights, cfg.min_weight)
+    except ValueError:
+        raise ValueError(f"{gmap.source}: no Gaussian was visible in any of the {stats['views']} rendered views") from None
+    encoder = stats.pop("encoder")
+    lifted = dict(stats, method="blending weights", planning=cfg.planning, image_scales=list(cfg.image_scales),
+                  rotations=cfg.rotations, seen_fraction=float(seen.float().mean()))
+    extra = dict(gmap.extra, lifted=lifted)
+    return replace(gmap, features=feats.cpu().half(), encoder=encoder, extra=extra)
