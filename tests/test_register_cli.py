@@ -38,8 +38,8 @@ def _cfg(out, **kw):
 
 
 def _semantic_cfg(out, **kw):
-    """For tests of what happens around registration: the semantic route alone is enough, and faster."""
-    return _cfg(out, coarse=CoarseConfig(route="semantic"), **kw)
+    """For tests of what happens around registration: the semantic route alone, coarse only, is enough and faster."""
+    return _cfg(out, coarse=CoarseConfig(route="semantic"), fine=False, **kw)
 
 
 def _digest(path):
@@ -49,10 +49,16 @@ def _digest(path):
 def test_two_maps_register_fuse_and_write_everything(maps, tmp_path):
     root, pair = maps
     before = _digest(root / "b.ply")
-    doc = run(_cfg(tmp_path / "out", source=root / "b.ply", target=root / "a.ply"))
+    (tmp_path / "gt.json").write_text(json.dumps({"matrix": pair.T_target_source.matrix().tolist()}))
+    doc = run(_cfg(tmp_path / "out", source=root / "b.ply", target=root / "a.ply", gt_transform=tmp_path / "gt.json"))
     out = tmp_path / "out"
     saved = json.loads((out / "transform.json").read_text())
     assert saved["pairs"][0]["trusted"] and saved["method"] == "SIREN-R" and saved["encoder"] == "synthetic"
+    fine = saved["pairs"][0]["fine"]
+    assert saved["fine"] is True and fine["confirmed"] and fine["views"]["kept"] >= 2
+    errors = saved["pairs"][0]["errors"]
+    assert errors["coarse"]["RE_deg"] < 1.0 and errors["final"]["RE_deg"] < 1.0 and errors["final"]["TE_pct"] < 1.0
+    assert "fine stage" in (out / "report.md").read_text()
     assert saved["pairs"][0]["route"] in saved["pairs"][0]["routes"]
     assert saved["pairs"][0]["support"]["depth_agreement"] > 0.5
     T = Sim3.from_dict(saved["T_target_source"])
@@ -107,8 +113,9 @@ def test_bad_inputs_are_named_and_refused(maps, tmp_path):
     assert _digest(broken) == digest
     with pytest.raises(RegisterError, match="--source and --target"):
         run(_cfg(out, source=root / "b.ply"))
-    with pytest.raises(RegisterError, match="not available"):
-        run(_cfg(out, source=root / "b.ply", target=root / "a.ply", fine=True))
+    (tmp_path / "gt.json").write_text('{"matrix": [[1, 0], [0, 1]]}')
+    with pytest.raises(RegisterError, match="gt.json: not a ground-truth transform"):
+        run(_cfg(out, source=root / "b.ply", target=root / "a.ply", gt_transform=tmp_path / "gt.json"))
     with pytest.raises(RegisterError, match="text tower"):
         run(_cfg(out, source=root / "b.ply", target=root / "a.ply", queries=("chair",)))
     assert not out.exists() or not any(out.iterdir())
@@ -193,11 +200,11 @@ def test_degenerate_maps_end_in_a_one_line_refusal(tmp_path):
     for name, pattern in (("one.ply", "1 usable Gaussian"), ("point.ply", "at one point"),
                           ("faint.ply", "opacity")):
         with pytest.raises(RegisterError, match=pattern) as e:
-            run(_cfg(tmp_path / "out", source=tmp_path / name, target=tmp_path / "a.ply"))
+            run(_cfg(tmp_path / "out", source=tmp_path / name, target=tmp_path / "a.ply", fine=False))
         assert "\n" not in str(e.value.code)
     for name in ("same.ply", "coplanar.ply"):  # no useful features / a flat map: a result or a refusal
         try:
-            run(_cfg(tmp_path / "out", source=tmp_path / name, target=tmp_path / "a.ply"))
+            run(_cfg(tmp_path / "out", source=tmp_path / name, target=tmp_path / "a.ply", fine=False))
         except RegisterError as e:
             assert "\n" not in str(e.code)
 
@@ -217,6 +224,6 @@ def test_drop_invalid_drops_nan_gaussians(maps, tmp_path):
     bad[:5] = float("nan")
     write_ply(dataclasses.replace(pair.source, means=bad), tmp_path / "nan.ply")
     with pytest.raises(RegisterError, match="--drop-invalid"):
-        run(_cfg(tmp_path / "out", source=tmp_path / "nan.ply", target=root / "a.ply"))
+        run(_cfg(tmp_path / "out", source=tmp_path / "nan.ply", target=root / "a.ply", fine=False))
     doc = run(_semantic_cfg(tmp_path / "out", source=tmp_path / "nan.ply", target=root / "a.ply", drop_invalid=True))
     assert doc["pairs"][0]["trusted"] and doc["fused"]["gaussians"] == len(pair.target) + len(pair.source) - 5

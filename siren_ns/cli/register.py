@@ -19,11 +19,13 @@ import tyro
 from rich.console import Console
 
 from siren_ns.gaussians import GaussianMap
+from siren_ns.geometry.sim3 import Sim3
 from siren_ns.io import MapReadError, read_map, write_ply
 from siren_ns.io.atomic import write_text_atomic
 from siren_ns.io.run_writer import write_nerfstudio_run
 from siren_ns.registration.frames import in_data_frames
 from siren_ns.registration.fuse import FuseConfig, fuse
+from siren_ns.registration.fine import FineConfig
 from siren_ns.registration.lift import LiftConfig, lift_features
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair, unusable_reason
 from siren_ns.registration.report import overlap_pictures, report_markdown
@@ -53,8 +55,14 @@ class RegisterConfig:
     """SIREN-R (closed form inside RANSAC) or SIREN-NR (closed form alone)."""
     queries: tuple[str, ...] = ()
     """Text queries selecting the Gaussians to match (needs a CLIP-like encoder); default: automatic selection."""
-    fine: bool = False
-    """Fine photometric refinement: not available in this release (coarse registration only)."""
+    fine: bool = True
+    """Fine photometric stage after the coarse one: both maps rendered around their overlap, optical flow (or
+    SIFT) between the renders, the residual Sim(3), then ICP; the result must be confirmed by the renders to be
+    trusted (--no-fine: coarse only)."""
+    gt_transform: Optional[Path] = None
+    """A ground-truth T_target_source (a transform.json of ours, or a JSON 4x4 matrix or {"matrix": 4x4}), in the
+    maps' model frames, or in their data frames under "T_target_source_data_frames": the errors of each stage
+    go into transform.json and report.md."""
     seed: int = 0
     """Seed of every random choice."""
     device: str = "cpu"
@@ -73,6 +81,8 @@ class RegisterConfig:
     """Height of the report's pictures and of the dataset's views, pixels."""
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
     """Coarse-stage settings (--method, --queries and --seed above override theirs)."""
+    fine_stage: FineConfig = field(default_factory=FineConfig)
+    """Fine-stage settings (views, correspondences, solver, rounds, the confirmation threshold)."""
     lift: LiftConfig = field(default_factory=LiftConfig)
     """How features are made for maps that have none."""
     fusion: FuseConfig = field(default_factory=FuseConfig)
@@ -101,12 +111,12 @@ def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Consol
     existing = {e for e, _ in have}
     enc = next(iter(existing)) if len(existing) == 1 and next(iter(existing)) in available_encoders() else cfg.lift.encoder
     lift = replace(cfg.lift, encoder=enc)
+    # Every map is lifted, those with trained features too: lifted and trained features of one encoder are not
+    # alike enough to match (real fox pair: 11 % of pairs agree, refused; both lifted: 25 %, trusted).
     out = []
     for m in maps:
-        if m.features is not None and m.encoder == enc:
-            out.append(m)
-            continue
-        why = "has no features" if m.features is None else f"has '{m.encoder}' features"
+        why = ("has no features" if m.features is None else f"has '{m.encoder}' features" if m.encoder != enc
+               else "is lifted too, like the other maps")
         t = time.perf_counter()
         with console.status(f"{Path(m.source).name} {why}: lifting '{enc}' features from rendered views") as st:
             try:
@@ -120,6 +130,44 @@ def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Consol
                       f"({m.extra['lifted']['views']} views, {m.extra['lifted']['seen_fraction']:.0%} of Gaussians seen)")
         out.append(m)
     return out
+
+
+def _read_ground_truth(path: Path) -> tuple[str, Sim3]:
+    """-> ("model" or "data", T_target_source) from a transform.json of ours, a 4x4 matrix, or {"matrix": 4x4}."""
+    try:
+        doc = json.loads(path.read_text())
+        frame = "model"
+        if isinstance(doc, dict) and doc.get("pairs") and len(doc["pairs"]) == 1:
+            doc = doc["pairs"][0]
+        if isinstance(doc, dict) and doc.get("T_target_source_data_frames"):
+            frame, doc = "data", doc["T_target_source_data_frames"]
+        elif isinstance(doc, dict) and "T_target_source" in doc:
+            doc = doc["T_target_source"]
+        matrix = doc["matrix"] if isinstance(doc, dict) else doc
+        return frame, Sim3.from_matrix(torch.tensor(matrix, dtype=torch.float64))
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError) as e:
+        raise RegisterError(f"{path}: not a ground-truth transform (a 4x4 matrix, {{\"matrix\": ...}} or a "
+                            f"transform.json with one pair): {e}") from None
+
+
+def _stage_errors(ground_truth: tuple[str, Sim3], res, source: GaussianMap, target: GaussianMap) -> dict:
+    """RE/TE/SE of the coarse and the final transform against the ground truth (in the model frames, where a
+    data-frame truth is moved by both runs' dataparser transforms; the errors are the same in either)."""
+    from siren_ns.geometry import metrics
+    from siren_ns.registration.frames import model_from_data
+
+    frame, T_true = ground_truth
+    if frame == "data":
+        if "dataparser_transforms" not in source.extra or "dataparser_transforms" not in target.extra:
+            return {"error": "the ground truth is in data frames, but a map is not a run with a dataparser transform"}
+        M_s, M_t = (model_from_data(m.extra["dataparser_transforms"]) for m in (source, target))
+        T_true = M_t @ T_true @ M_s.inverse()
+    stages = {"coarse": Sim3.from_dict(res.fine["T_target_source_coarse"])} if res.fine else {}
+    stages["final"] = res.T_target_source
+    pts, ext = source.means.double(), target.robust_extent()
+    return {name: {"RE_deg": metrics.rotation_error_deg(T.R, T_true.R),
+                   "TE_pct": metrics.translation_error_pct(T, T_true, pts, ext),
+                   "SE_pct": metrics.scale_error_pct(T, T_true)} for name, T in stages.items()}
 
 
 def _relevancy_fn(encoder_name: str, queries: tuple[str, ...]):
@@ -140,9 +188,8 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
     """Registers and fuses; returns the transform.json document. Raises RegisterError (a SystemExit)."""
     console = console or Console()
     t_start = time.perf_counter()
-    if cfg.fine:
-        raise RegisterError("the fine photometric stage is not available in this release; run without --fine")
     paths = _input_paths(cfg)
+    ground_truth = _read_ground_truth(cfg.gt_transform) if cfg.gt_transform else None
     maps = []
     for p in paths:
         try:
@@ -166,7 +213,7 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
         with console.status(f"{path.name} → {paths[0].name}") as st:
             try:
                 res = register_pair(source, target, coarse, lambda stage: st.update(f"{path.name} → {paths[0].name}: {stage}"),
-                                    relevancy)
+                                    relevancy, cfg.fine_stage if cfg.fine else None)
             except RegistrationError as e:
                 raise RegisterError(f"{path} → {paths[0]}: {e}; nothing was written") from None
         for name, r in res.routes.items():
@@ -177,6 +224,11 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
             if sup.get("depth_pixels"):
                 line += f", depth agreement {sup['depth_agreement']:.0%} of {sup['depth_pixels']:,} pixels"
             console.print(line + ("" if r["trusted"] else f" ({r['reason']})"))
+        if res.fine:
+            f = res.fine
+            console.print(f"  fine stage: {'refined' if f['refined'] else 'coarse kept'}, "
+                          f"{'confirmed' if f['confirmed'] else 'not confirmed'} ({f['render_agreement']:.0%} of the "
+                          f"overlap's pixels agree), {res.seconds['fine']:.1f} s: {f['reason']}")
         console.print(f"{path.name} → {paths[0].name}: the {res.route} route wins, scale {res.T_target_source.s:.4g}, "
                       f"{res.seconds['total']:.1f} s")
         if not res.trusted and not cfg.force:
@@ -198,8 +250,9 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
         pairs = []
         with console.status("rendering before/after pictures"):
             for k, (path, source, res) in enumerate(zip(paths[1:], maps[1:], results), start=1):
+                T_coarse = Sim3.from_dict(res.fine["T_target_source_coarse"]) if res.fine.get("refined") else None
                 pics = overlap_pictures(target, source, res.T_target_source, staging, f"pair{k}",
-                                        cfg.view_width, cfg.view_height)
+                                        cfg.view_width, cfg.view_height, T_coarse=T_coarse)
                 T_data = in_data_frames(res.T_target_source, source.extra, target.extra)
                 pairs.append({
                     "source": str(path), "target": str(paths[0]),
@@ -207,8 +260,10 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
                     "T_target_source_data_frames": None if T_data is None else T_data.to_dict(),
                     "trusted": res.trusted, "reason": res.reason, "route": res.route, "rule": res.rule,
                     "counts": res.counts, "support": res.support, "routes": res.routes, "seconds": res.seconds,
-                    "pictures": pics,
+                    "fine": res.fine or None, "pictures": pics,
                 })
+                if ground_truth is not None:
+                    pairs[-1]["errors"] = _stage_errors(ground_truth, res, source, target)
         with console.status("writing the fused map (.ply and nerfstudio run)"):
             write_ply(fused, staging / "fused.ply")
             config = write_nerfstudio_run(fused, out, cfg.experiment, n_views=cfg.dataset_views,
@@ -218,7 +273,7 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
         doc = {
             "siren_ns_version": package_version("siren-ns"),
             "method": "SIREN-R" if cfg.method == "r" else "SIREN-NR",
-            "fine": False,
+            "fine": cfg.fine,
             "encoder": maps[0].encoder,
             "reference": str(paths[0]),
             "frames": "T_target_source maps the source map's model coordinates into the target's; "

@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Literal
+from typing import TYPE_CHECKING, Callable, Literal
 
 import torch
 from torch import Tensor
@@ -21,6 +21,9 @@ from siren_ns.registration.polish import PolishConfig, polish_icp
 from siren_ns.registration.ransac import RansacConfig, ransac_sim3, support
 from siren_ns.registration.similarity import mutual_top_k, normalise_features
 from siren_ns.registration.verify import VerifyConfig, depth_agreement
+
+if TYPE_CHECKING:
+    from siren_ns.registration.fine import FineConfig
 
 MIN_GAUSSIANS = 10
 """A map with fewer usable Gaussians than this cannot be registered."""
@@ -103,6 +106,8 @@ class RegistrationResult:
     counts: dict = field(default_factory=dict)
     support: dict = field(default_factory=dict)
     seconds: dict = field(default_factory=dict)
+    fine: dict = field(default_factory=dict)
+    """The fine stage's account (`FineResult.summary()`, with the coarse transform and verdict), when it ran."""
 
 
 @dataclass
@@ -243,6 +248,20 @@ def _depth_verdict(source, target, T, ext_t, inlier_points, cfg: CoarseConfig, s
                   f"depth")
 
 
+def _recheck(pairs: _Correspondences, source, target, T: Sim3, cfg: CoarseConfig, progress) -> tuple[bool, str, dict]:
+    """The trust decision on a transform from elsewhere (the fine stage), with a route's correspondences.
+    -> (trusted, reason, support figures)"""
+    ext_t = target.robust_extent()
+    inl, cov, cov_frac = support(T, pairs.p, pairs.q, cfg.ransac.inlier_threshold * ext_t,
+                                 cfg.ransac.coverage_voxel * ext_t)
+    stats = {"inlier_fraction": float(inl.float().mean()), "coverage_voxels": cov, "coverage_fraction": cov_frac}
+    trusted, reason = _support_verdict(stats, cfg)
+    if cfg.verify.enabled and trusted:
+        progress("rendering both maps to check depth agreement of the refined transform")
+        trusted, reason = _depth_verdict(source, target, T, ext_t, pairs.q[inl], cfg, stats)
+    return trusted, reason, stats
+
+
 def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, progress) -> RouteResult:
     t0 = time.perf_counter()
     ext_s, ext_t = source.robust_extent(), target.robust_extent()
@@ -295,9 +314,14 @@ def _best(results: dict[str, RouteResult]) -> RouteResult:
 
 
 def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
-                  progress: Callable[[str], None] = lambda stage: None, relevancy=None) -> RegistrationResult:
+                  progress: Callable[[str], None] = lambda stage: None, relevancy=None,
+                  fine: "FineConfig | None" = None) -> RegistrationResult:
     """T_target_source for two maps, no initial guess. The semantic route needs per-Gaussian features of one
-    encoder in both maps; `auto` falls back to the geometric route alone when they have none."""
+    encoder in both maps; `auto` falls back to the geometric route alone when they have none.
+
+    fine: when given, the fine photometric stage refines the winning route's transform, and the trust decision
+    is taken again on the refined transform (same support and depth checks), which the fine stage must also
+    confirm (its renders agree)."""
     for name, m in (("source", source), ("target", target)):
         why = unusable_reason(m)
         if why:
@@ -357,12 +381,30 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
     best = _best(results)
     if best.T_target_source is None:
         raise RegistrationError("; ".join(f"{n} route: {r.reason}" for n, r in results.items()))
+    T, trusted, reason, support = best.T_target_source, best.trusted, best.reason, best.support
+    fine_info: dict = {}
+    if fine is not None:
+        from siren_ns.registration.fine import refine
+
+        t1 = time.perf_counter()
+        fr = refine(source, target, T, fine, progress)
+        fine_info = fr.summary()
+        fine_info["T_target_source_coarse"] = T.to_dict()
+        fine_info["coarse_trusted"], fine_info["coarse_reason"] = trusted, reason
+        if fr.refined:
+            T = fr.T_target_source
+            pairs = sets[best.route] if best.route != "union" else _union(sets["semantic"], sets["geometric"])
+            trusted, reason, refined_support = _recheck(pairs, source, target, T, cfg, progress)
+            support = dict(support, **refined_support)
+        if trusted and not fr.confirmed:
+            trusted, reason = False, f"the fine stage cannot confirm it: {fr.reason}"
+        seconds["fine"] = time.perf_counter() - t1
     seconds["total"] = time.perf_counter() - t0
     counts.update(best.counts)
-    reason = best.reason if len(results) == 1 else f"{best.route} route: {best.reason}"
+    reason = reason if len(results) == 1 else f"{best.route} route: {reason}"
     if best.route == "union":
         rule = f"{rule}; and {geometric_rule}"
     elif best.route == "geometric":
         rule = geometric_rule
-    return RegistrationResult(best.T_target_source, best.trusted, reason, rule, best.route,
-                              {n: r.summary() for n, r in results.items()}, counts, best.support, seconds)
+    return RegistrationResult(T, trusted, reason, rule, best.route, {n: r.summary() for n, r in results.items()},
+                              counts, support, seconds, fine_info)

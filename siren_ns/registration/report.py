@@ -14,9 +14,10 @@ from siren_ns.render.view_planning import plan_views
 
 
 def overlap_pictures(target: GaussianMap, source: GaussianMap, T_target_source: Sim3, folder: Path, name: str,
-                     width: int = 320, height: int = 240, n_views: int = 2) -> list[str]:
+                     width: int = 320, height: int = 240, n_views: int = 2, T_coarse: Sim3 | None = None) -> list[str]:
     """Renders around the region where the registered source lands on the target: the target alone, both maps
-    before registration (source taken as if in the target's frame) and after. -> PNG file names written"""
+    before registration (source taken as if in the target's frame), after the coarse stage when `T_coarse` is
+    given (the fine stage refined it), and after. -> PNG file names written"""
     moved = source.transformed(T_target_source)
     lo_t, hi_t = target.robust_box()
     m = moved.means
@@ -25,8 +26,12 @@ def overlap_pictures(target: GaussianMap, source: GaussianMap, T_target_source: 
     cams = plan_views(region, n_views, 0, width, height, distance=0.8)
     as_is = GaussianMap.concat([target.without_features(), source.without_features()])
     fused = GaussianMap.concat([target.without_features(), moved.without_features()])
+    stages = [("target", target), ("before", as_is)]
+    if T_coarse is not None:
+        stages.append(("coarse", GaussianMap.concat([target.without_features(),
+                                                     source.transformed(T_coarse).without_features()])))
     files = []
-    for label, gmap in (("target", target), ("before", as_is), ("after", fused)):
+    for label, gmap in stages + [("after", fused)]:
         with torch.no_grad():
             rgb = render_map(gmap, cams).rgb
         fname = f"{name}_{label}.png"
@@ -62,9 +67,26 @@ def report_markdown(title: str, pairs: list[dict], fused_info: dict) -> str:
             if rs.get("depth_pixels"):
                 fig += f", depth agreement {rs['depth_agreement']:.0%}"
             lines.append(f"  - {name}: {'trusted' if r['trusted'] else 'not trusted'}; {fig}; {r['reason']}")
+        f = p.get("fine")
+        if f:
+            lines.append(f"- fine stage: **{'refined' if f['refined'] else 'coarse transform kept'}**, "
+                         f"{'confirmed' if f['confirmed'] else 'not confirmed'} by the renders "
+                         f"({f['render_agreement']:.0%} of the overlap's pixels agree; coarse stage: "
+                         f"{'trusted' if f['coarse_trusted'] else 'not trusted'}); {f['reason']}")
+            lines.append(f"  - poses: {f['views'].get('planned', 0)} planned, {f['views'].get('kept', 0)} kept "
+                         f"(too little drawn {f['views'].get('too_little_drawn', 0)}, dissimilar "
+                         f"{f['views'].get('dissimilar', 0)})")
+        errors = p.get("errors") or {}
+        if "error" in errors:
+            lines.append(f"- ground truth not compared: {errors['error']}")
+            errors = {}
+        for stage, e in errors.items():
+            lines.append(f"- error after the {stage} stage (ground truth given): RE {e['RE_deg']:.4f}°, "
+                         f"TE {e['TE_pct']:.4f} %, SE {e['SE_pct']:.4f} %")
         lines.append("- seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in p["seconds"].items()))
-        lines += ["", "| target | before | after |", "|---|---|---|",
-                  "| " + " | ".join(f"![{f}]({f})" for f in p["pictures"]) + " |", ""]
+        labels = [Path(x).stem.rsplit("_", 1)[-1] for x in p["pictures"]]
+        lines += ["", "| " + " | ".join(labels) + " |", "|" + "---|" * len(labels),
+                  "| " + " | ".join(f"![{x}]({x})" for x in p["pictures"]) + " |", ""]
     lines += ["## Fused map", "", f"- {fused_info['gaussians']:,} Gaussians", f"- nerfstudio run: `{fused_info['config']}`",
               f"- .ply: `{fused_info['ply']}`", ""]
     return "\n".join(lines)

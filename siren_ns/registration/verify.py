@@ -78,7 +78,7 @@ class DepthAgreement:
     views: int
 
 
-def _crop(gmap: GaussianMap, centre: Tensor, R: Tensor, lo: Tensor, hi: Tensor) -> GaussianMap:
+def crop_to_box(gmap: GaussianMap, centre: Tensor, R: Tensor, lo: Tensor, hi: Tensor) -> GaussianMap:
     local = (gmap.means.double() - centre) @ R
     return gmap.select(((local >= lo) & (local <= hi)).all(-1))
 
@@ -109,21 +109,28 @@ def _plane_distance(depth: Tensor, cams: PinholeCameras, plane: Tensor) -> Tenso
     return (X @ plane[:3] + plane[3]).abs()
 
 
-def overlap_views(points: Tensor, cfg: VerifyConfig) -> tuple[PinholeCameras, Tensor, Tensor, Tensor, Tensor]:
-    """Views around the robust box of `points` [P, 3] (target frame), enlarged by `cfg.enlarge`.
+def overlap_views(points: Tensor, views: int, width: int, height: int, enlarge: float,
+                  distances: tuple[float, ...] = (1.0,), fov_x_deg: float = 60.0,
+                  seed: int = 1) -> tuple[PinholeCameras, Tensor, Tensor, Tensor, Tensor]:
+    """Views on rings around the robust box of `points` [P, 3] (target frame), enlarged by `enlarge`, looking at
+    it: the box fills the view at distance 1; the views alternate over `distances` (multiples of that).
 
     -> (cameras, centre [3], rotation [3, 3] of the box's principal frame, lo [3], hi [3] of the enlarged box)
     """
     centre, R, lo, hi = principal_frame(points)
-    half = cfg.enlarge * (hi - lo).clamp_min(1e-3 * (hi - lo).norm()) / 2
-    radius = 1.1 * half.norm().item() / torch.tan(torch.deg2rad(torch.tensor(30.0))).item()
-    rings = ring_cameras(torch.zeros(3, dtype=torch.float64), radius, cfg.views, cfg.width, cfg.height, 60.0,
-                         elevations_deg=(35.0, -35.0, 65.0, -65.0), seed=1)
+    half = enlarge * (hi - lo).clamp_min(1e-3 * (hi - lo).norm()) / 2
+    tan = torch.tan(torch.deg2rad(torch.tensor(fov_x_deg / 2))).item()
+    radius = 1.1 * half.norm().item() / tan
+    rings = ring_cameras(torch.zeros(3, dtype=torch.float64), radius, views, width, height, fov_x_deg,
+                         elevations_deg=(35.0, -35.0, 65.0, -65.0), seed=seed)
+    c2w = rings.c2w.double()
+    factor = torch.tensor([distances[i % len(distances)] for i in range(views)], dtype=torch.float64)
+    c2w[:, :3, 3] *= factor[:, None]
     to_world = torch.eye(4, dtype=torch.float64)
     to_world[:3, :3], to_world[:3, 3] = R, centre
-    c2w = (to_world @ rings.c2w.double()).float()
-    K = intrinsics(60.0, cfg.width, cfg.height).expand(len(c2w), 3, 3).clone()
-    return PinholeCameras(c2w, K, cfg.width, cfg.height), centre, R, -half, half
+    c2w = (to_world @ c2w).float()
+    K = intrinsics(fov_x_deg, width, height).expand(len(c2w), 3, 3).clone()
+    return PinholeCameras(c2w, K, width, height), centre, R, -half, half
 
 
 def depth_agreement(source: GaussianMap, target: GaussianMap, T_target_source: Sim3, focus: Tensor,
@@ -132,11 +139,11 @@ def depth_agreement(source: GaussianMap, target: GaussianMap, T_target_source: S
     overlap: the agreeing correspondences' target ends) and compare their depths."""
     if len(focus) < 10:
         return DepthAgreement(float("nan"), 0, 0.0, 0.0, float("nan"), 0)
-    cams, centre, R, lo, hi = overlap_views(focus.double(), cfg)
+    cams, centre, R, lo, hi = overlap_views(focus.double(), cfg.views, cfg.width, cfg.height, cfg.enlarge)
     thickness = float(hi[2] - lo[2]) / cfg.enlarge / target_extent
     opaque = lambda m: m.select(m.opacities >= cfg.min_opacity).without_features()  # noqa: E731
-    moved = opaque(_crop(source.transformed(T_target_source), centre, R, lo, hi))
-    tgt = opaque(_crop(target, centre, R, lo, hi))
+    moved = opaque(crop_to_box(source.transformed(T_target_source), centre, R, lo, hi))
+    tgt = opaque(crop_to_box(target, centre, R, lo, hi))
     if len(moved) == 0 or len(tgt) == 0:
         return DepthAgreement(float("nan"), 0, 0.0, thickness, float("nan"), len(cams))
     tol = cfg.depth_tolerance * target_extent

@@ -1,0 +1,647 @@
+"""Fine photometric registration (SIREN §4): both maps rendered at the same poses around their overlap,
+correspondences between the two renders of each pose, and the residual Sim(3) solved from them.
+
+The source is rendered moved by the current estimate T, so a perfect T makes both renders of a pose alike and
+every correspondence sits at one pixel; what is left is the residual D (moved source → target), and T ← D ∘ T.
+Correspondences come from dense optical flow (default) or SIFT (`local_features`). Solvers of D:
+- "depth" (default): each correspondence lifted to 3D in both maps by their depth renders, RANSAC's closed form
+  on those pairs, then the symmetric reprojection error minimised (a point's depth error hardly moves its
+  reprojection into the pose it was matched in, so this pins the rotation down far better than 3D distances);
+- "photometric": direct alignment, Gauss–Newton on the colour difference of the renders (no correspondences);
+- "sfm": the paper's route, structure from motion through pycolmap on all the renders (`sfm_align`), then the
+  Sim(3) between the reconstructed camera centres of each map's renders.
+The poses stay fixed in the target frame over the rounds, so the costs are comparable between rounds. Never
+worse: a refinement replaces the coarse transform only if it lowers the photometric cost (the colour difference
+where both maps draw) and does not raise the geometric one (what the coarse stage's ICP lowered); a refined
+transform is then polished by ICP. The renders' agreement at the result (`render_agreement`) is the evidence
+the trust decision takes from this stage.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from siren_ns.gaussians import GaussianMap
+from siren_ns.geometry.sim3 import Sim3
+from siren_ns.registration.local_features import LocalFeatureConfig, extract, flow_matches, mutual_ratio_matches
+from siren_ns.registration.polish import PolishConfig, polish_icp
+from siren_ns.registration.ransac import RansacConfig, ransac_sim3
+from siren_ns.registration.verify import crop_to_box, overlap_views
+from siren_ns.render import PinholeCameras, render_map
+
+
+@dataclass
+class FineConfig:
+    """The fine photometric stage: rendered views of the overlap, local features, the residual Sim(3)."""
+
+    views: int = 12
+    """Poses around the overlap at which both maps are rendered."""
+    distances: tuple[float, ...] = (1.0, 0.6)
+    """Camera distances, alternating, as multiples of the distance at which the overlap's box fills the view."""
+    width: int = 320
+    """Width of the renders in pixels."""
+    height: int = 240
+    """Height of the renders in pixels."""
+    fov_x_deg: float = 60.0
+    """Horizontal field of view of the renders."""
+    overlap_radius: float = 0.02
+    """The overlap: target Gaussians with a moved source Gaussian within this fraction of the target's extent."""
+    enlarge: float = 1.25
+    """The overlap's box is enlarged by this factor; both maps are cropped to it before rendering (content
+    outside the overlap would hide it from some poses)."""
+    min_opacity: float = 0.3
+    """Only Gaussians at least this opaque are rendered."""
+    min_drawn: float = 0.1
+    """A pose is kept only if each map draws at least this fraction of its pixels."""
+    min_similarity: float = 0.5
+    """A pose is kept only if the two renders' pooled embeddings (the mean of the map encoder's dense features
+    over the pixels both draw) have at least this cosine."""
+    features: LocalFeatureConfig = field(default_factory=LocalFeatureConfig)
+    """Local features of the renders."""
+    solver: Literal["depth", "photometric", "sfm"] = "depth"
+    """How the residual Sim(3) is solved from the matches (see the module's docstring)."""
+    min_alpha: float = 0.5
+    """A keypoint is lifted to 3D only where its render is at least this opaque (its depth is a surface's)."""
+    max_depth_step: float = 0.05
+    """...and where the depth varies by less than this fraction of itself over the 3x3 pixels around it."""
+    inlier_threshold: float = 0.01
+    """RANSAC's threshold on the lifted matches' 3D distance ("depth" solver), as a fraction of the target's
+    extent; it only seeds the reprojection refinement."""
+    reprojection_threshold: float = 2.0
+    """A match agrees with a residual when both its reprojection errors are below this many pixels; also the
+    scale of the refinement's Huber loss ("depth" solver)."""
+    min_inliers: int = 30
+    """Fewer agreeing matches than this: the round gives no update."""
+    min_inlier_fraction: float = 0.25
+    """...or fewer than this fraction of the lifted matches."""
+    max_update_deg: float = 20.0
+    """A residual rotating by more than this is not a refinement: the round gives no update."""
+    max_update_translation: float = 0.2
+    """...nor one moving the overlap's centre by more than this fraction of the target's extent."""
+    blur_pixels: tuple[float, ...] = (2.0, 2.0, 1.0, 1.0, 0.5, 0.5)
+    """"photometric" solver: the renders are blurred by this many pixels in round 1, 2, ... (the last value
+    for later rounds): a wide basin first, then precision."""
+    geometric_distance: float = 0.01
+    """Scale of the geometric cost (`polish.alignment_cost`: truncated squared distances of the overlap's source
+    centres to the nearest target centre), as a fraction of the target's extent."""
+    min_render_agreement: float = 0.05
+    """The fine stage confirms a result only if at least this fraction of the overlap's pixels agree
+    (`render_agreement`). Measured: the real fox pair 0.17 at the coarse result (0.17–0.23 after refinement),
+    the generated hard suite 0.09; the fox pair rotated by 10° 0.011, shifted by 5 % of its extent 0.000."""
+    polish: PolishConfig = field(default_factory=PolishConfig)
+    """Scaled ICP on the Gaussian centres, started from a refined transform."""
+    rounds: int = 2
+    """Solve–re-render rounds at most."""
+    tolerance_deg: float = 0.005
+    """Stop when a residual rotates by less than this..."""
+    tolerance_translation: float = 0.0002
+    """...and moves the overlap's centre by less than this fraction of the target's extent."""
+    seed: int = 0
+    """Seed of RANSAC's sampling."""
+
+
+@dataclass
+class FineResult:
+    T_target_source: Sim3
+    """The refined transform, or the coarse one when no refinement lowered the alignment cost."""
+    refined: bool
+    """Whether the result differs from the coarse transform."""
+    confirmed: bool
+    """Whether the renders agree with the result: a round found a residual within the update bounds that enough
+    correspondences agree with, and `render_agreement` is at least `min_render_agreement`."""
+    reason: str
+    """What happened, in words."""
+    views: dict
+    """Poses planned and kept, and why the others were dropped."""
+    rounds: list[dict]
+    """Per round: the cost of the estimate rendered, keypoints, matches, lifted matches, inliers, the residual."""
+    cost_before: float
+    """Photometric cost of the coarse transform: mean absolute colour difference where both maps draw."""
+    cost_after: float
+    """...of the result."""
+    seconds: dict
+    render_agreement: float = float("nan")
+    """`render_agreement` of the result: the fraction of the overlap's pixels where both renders show the same
+    content at the same place (optical flow under 2 pixels)."""
+
+    def summary(self) -> dict:
+        return {"refined": self.refined, "confirmed": self.confirmed, "reason": self.reason,
+                "render_agreement": self.render_agreement, "cost_before": self.cost_before,
+                "cost_after": self.cost_after, "views": self.views, "rounds": self.rounds, "seconds": self.seconds,
+                "T_target_source": self.T_target_source.to_dict()}
+
+
+@dataclass
+class _Renders:
+    rgb: Tensor
+    depth: Tensor
+    alpha: Tensor
+
+
+def _subset(r, idx: list[int]) -> _Renders:
+    return _Renders(r.rgb[idx], r.depth[idx], r.alpha[idx])
+
+
+def overlap_points(source: GaussianMap, target: GaussianMap, T: Sim3, radius: float, min_opacity: float) -> Tensor:
+    """Centres [P, 3] of the opaque target Gaussians that have an opaque moved source Gaussian within `radius`."""
+    from scipy.spatial import cKDTree
+
+    tgt = target.means[target.opacities >= min_opacity].double()
+    src = T.apply(source.means[source.opacities >= min_opacity].double())
+    if len(tgt) == 0 or len(src) == 0:
+        return tgt[:0]
+    d, _ = cKDTree(src.cpu().numpy()).query(tgt.cpu().numpy(), k=1, distance_upper_bound=radius)
+    return tgt[torch.from_numpy(np.isfinite(d))]
+
+
+def render_agreement(t_render, s_render, views: list[int], cfg: LocalFeatureConfig, max_flow: float = 2.0) -> float:
+    """Fraction of the grid points where both renders are opaque whose forward–backward-consistent optical flow
+    (target render → source render) is shorter than `max_flow` pixels: how much of the overlap the two maps
+    show at the same place, seen by image content rather than by depth (nan when nothing is drawn by both)."""
+    both = (t_render.alpha[..., 0] > 0.5) & (s_render.alpha[..., 0] > 0.5)
+    n = agree = 0
+    step = cfg.grid_step
+    for c in views:
+        n += int(both[c][step // 2::step, step // 2::step].sum())
+        xy_t, xy_s = flow_matches(t_render.rgb[c], s_render.rgb[c], both[c], cfg)
+        agree += int((np.linalg.norm(xy_s - xy_t, axis=1) < max_flow).sum())
+    return agree / n if n else float("nan")
+
+
+def photometric_cost(a, b) -> tuple[float, int]:
+    """Mean absolute colour difference of two renders of the same poses where both draw (alpha > 0.5).
+    a, b: RenderOutput [C, H, W, ·] -> (cost, pixels)."""
+    both = (a.alpha[..., 0] > 0.5) & (b.alpha[..., 0] > 0.5)
+    n = int(both.sum())
+    if n == 0:
+        return float("inf"), 0
+    return float((a.rgb - b.rgb).abs().mean(-1)[both].mean()), n
+
+
+def lift_keypoints(xy: np.ndarray, depth: Tensor, alpha: Tensor, c2w: Tensor, K: Tensor, min_alpha: float,
+                   max_step: float) -> tuple[Tensor, Tensor]:
+    """World points of keypoints from a depth render.
+
+    xy: [M, 2] pixels (top-left centre at 0.5); depth, alpha: [H, W]; c2w: [4, 4]; K: [3, 3]
+    -> (points [M, 3] float64, valid [M] bool: opaque enough, not on a depth edge, inside the image).
+    The depth is the render's at the keypoint's pixel; the ray goes through the keypoint's exact position.
+    """
+    H, W = depth.shape
+    x = torch.from_numpy(xy).double()
+    u, v = x[:, 0].floor().long(), x[:, 1].floor().long()
+    valid = (u >= 1) & (u < W - 1) & (v >= 1) & (v < H - 1)
+    u, v = u.clamp(1, W - 2), v.clamp(1, H - 2)
+    z = depth.double()[v, u]
+    patch = torch.stack([depth.double()[v + dv, u + du] for dv in (-1, 0, 1) for du in (-1, 0, 1)], -1)
+    valid &= alpha[v, u] >= min_alpha
+    valid &= (patch.amax(-1) - patch.amin(-1)) < max_step * z
+    valid &= z > 0
+    rays = torch.cat((x, torch.ones(len(x), 1, dtype=torch.float64)), -1) @ torch.linalg.inv(K.double()).T
+    cam = rays * z[:, None]
+    pts = cam @ c2w[:3, :3].double().T + c2w[:3, 3].double()
+    return pts, valid
+
+
+def _pooled_embeddings(encoder, rgb: Tensor, mask: Tensor) -> Tensor:
+    """[C, D] mean of the encoder's dense features of each render over `mask` [C, H, W], unit length."""
+    from siren_ns.semantics import upsample
+
+    out = []
+    for i in range(len(rgb)):
+        with torch.no_grad():
+            f = encoder.encode(rgb[i : i + 1].clamp(0, 1))[0]
+        f = upsample(f, rgb.shape[1], rgb.shape[2]).float()
+        m = mask[i]
+        out.append(f[m].mean(0) if m.any() else f.new_zeros(f.shape[-1]))
+    return torch.nn.functional.normalize(torch.stack(out), dim=-1)
+
+
+def _update_size(D: Sim3, centre: Tensor, extent: float) -> tuple[float, float]:
+    """(rotation in degrees, displacement of `centre` [3] as a fraction of `extent`) of a residual D."""
+    angle = math.degrees(math.acos(max(-1.0, min(1.0, (float(torch.trace(D.R)) - 1) / 2))))
+    return angle, float((D.apply(centre[None].double())[0] - centre.double()).norm()) / extent
+
+
+def _solve_depth(matches, t_render, s_render, cams, keep_idx, cfg: FineConfig, ext: float, g) -> tuple[Sim3 | None, dict]:
+    """Residual from matches lifted to 3D in both renders. matches: per kept pose (xy_t, xy_s) [M, 2] each."""
+    P, Q, XS, XT, V = [], [], [], [], []
+    for (xy_t, xy_s), c in zip(matches, keep_idx):
+        if len(xy_t) == 0:
+            continue
+        qt, ok_t = lift_keypoints(xy_t, t_render.depth[c, ..., 0], t_render.alpha[c, ..., 0], cams.c2w[c], cams.K[c],
+                                  cfg.min_alpha, cfg.max_depth_step)
+        ps, ok_s = lift_keypoints(xy_s, s_render.depth[c, ..., 0], s_render.alpha[c, ..., 0], cams.c2w[c],
+                                  cams.K[c], cfg.min_alpha, cfg.max_depth_step)
+        ok = ok_t & ok_s
+        P.append(ps[ok])
+        Q.append(qt[ok])
+        XS.append(torch.from_numpy(xy_s).double()[ok])
+        XT.append(torch.from_numpy(xy_t).double()[ok])
+        V.append(torch.full((int(ok.sum()),), c, dtype=torch.long))
+    stats: dict = {"lifted": int(sum(len(p) for p in P))}
+    if stats["lifted"] < max(3, cfg.min_inliers):
+        return None, stats
+    p, q, xy_s, xy_t, view = torch.cat(P), torch.cat(Q), torch.cat(XS), torch.cat(XT), torch.cat(V)
+    rc = RansacConfig(inlier_threshold=cfg.inlier_threshold, coverage_voxel=cfg.inlier_threshold,
+                      min_edge=0.02, max_hypotheses=4096, min_hypotheses=512)
+    rr = ransac_sim3(p, q, torch.ones(len(p), dtype=torch.float64), ext, ext, rc, g)
+    if rr is None:
+        return None, stats
+    stats.update(ransac_inliers=int(rr.inliers.sum()), ransac_deg=_update_size(rr.T_target_source, q.mean(0), ext)[0])
+    # The closed form on lifted points inherits the depth renders' noise; reprojected into the pose it was
+    # matched in, a point's depth error hardly moves it (both renders share the pose), so the 2D residuals pin
+    # the rotation down far better. Started from no residual (the coarse estimate is close) and robust to the
+    # matches the closed form rejected.
+    keep = rr.inliers
+    D, r2d = refine_reprojection(p[keep], q[keep], xy_s[keep], xy_t[keep], view[keep], cams, cfg.reprojection_threshold)
+    inl = r2d < cfg.reprojection_threshold
+    stats.update(inliers=int(inl.sum()), inlier_fraction=float(inl.sum()) / len(p),
+                 reprojection_median_px=float(r2d[inl].median()) if inl.any() else float("nan"))
+    return D, stats
+
+
+def _rotation(w: Tensor) -> Tensor:
+    """Rodrigues: axis-angle [3] -> [3, 3], differentiable at 0."""
+    theta2 = (w * w).sum()
+    K = torch.zeros(3, 3, dtype=w.dtype)
+    K = K.index_put((torch.tensor([2, 1, 0, 2, 1, 0]), torch.tensor([1, 2, 2, 0, 0, 1])),
+                    torch.stack((w[0], -w[0], w[1], -w[1], w[2], -w[2])))
+    small = theta2 < 1e-12
+    theta = torch.sqrt(torch.where(small, torch.ones_like(theta2), theta2))
+    a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / (theta * theta))
+    return torch.eye(3, dtype=w.dtype) + a * K + b * (K @ K)
+
+
+def _project(X: Tensor, w2c: Tensor, K: Tensor) -> Tensor:
+    """X: [M, 3] world points, w2c: [M, 4, 4], K: [M, 3, 3] -> [M, 2] pixels."""
+    x = torch.einsum("mij,mj->mi", w2c[:, :3, :3], X) + w2c[:, :3, 3]
+    uv = torch.einsum("mij,mj->mi", K, x / x[:, 2:3].clamp_min(1e-9))
+    return uv[:, :2]
+
+
+def refine_reprojection(p: Tensor, q: Tensor, xy_s: Tensor, xy_t: Tensor, view: Tensor, cams: PinholeCameras,
+                        threshold: float, iterations: int = 15, reselect: int = 2) -> tuple[Sim3, Tensor]:
+    """The residual D (moved source → target) minimising the symmetric reprojection error of matched keypoints.
+
+    p, q: [M, 3] the source and target ends of each match, lifted by their depth renders; xy_s, xy_t: [M, 2]
+    their pixels; view: [M] the pose each was matched in. Residuals π(D p) − xy_t and π(D⁻¹ q) − xy_s in that
+    pose, Huber-weighted (scale `threshold` pixels), Levenberg–Marquardt from D = identity, parametrised about
+    the matches' centroid; then `reselect` times again on the matches whose errors are under `threshold` only
+    (a Huber loss still lets far outliers pull). -> (D, per-match error [M]: the larger of its two, pixels)
+    """
+    w2c_all = torch.linalg.inv(cams.c2w.double())[view]
+    K_all = cams.K.double()[view]
+    c = q.mean(0)
+
+    def residuals(x: Tensor, m: Tensor) -> Tensor:
+        R, t, s = _rotation(x[:3]), x[3:6], torch.exp(x[6])
+        fwd = (p[m] - c) @ R.T * s + c + t
+        back = ((q[m] - c - t) @ R) / s + c
+        return torch.cat((_project(fwd, w2c_all[m], K_all[m]) - xy_t[m],
+                          _project(back, w2c_all[m], K_all[m]) - xy_s[m]), -1)  # [M, 4]
+
+    def huber(r: Tensor) -> Tensor:
+        n = r.reshape(-1, 2).norm(dim=-1)
+        return torch.where(n <= threshold, 0.5 * n * n, threshold * (n - 0.5 * threshold)).sum()
+
+    def solve(x: Tensor, m: Tensor) -> Tensor:
+        r = residuals(x, m)
+        cost, damping = huber(r), 1e-4
+        for _ in range(iterations):
+            J = torch.func.jacfwd(lambda v: residuals(v, m).reshape(-1))(x)  # [4M, 7]
+            norm = r.reshape(-1, 2).norm(dim=-1).repeat_interleave(2)
+            w = torch.where(norm <= threshold, torch.ones_like(norm), threshold / norm.clamp_min(1e-12))
+            A = J.T @ (w[:, None] * J)
+            b = -(J.T @ (w * r.reshape(-1)))
+            while damping < 1e8:  # Levenberg–Marquardt: a step is taken only if it lowers the robust cost
+                step = torch.linalg.solve(A + damping * torch.diag(A.diagonal().clamp_min(1e-12)), b)
+                r_new = residuals(x + step, m)
+                if huber(r_new) < cost:
+                    x, r, cost, damping = x + step, r_new, huber(r_new), damping / 10
+                    break
+                damping *= 10
+            else:
+                break
+            if float(step.abs().max()) < 1e-12:
+                break
+        return x
+
+    def errors(x: Tensor) -> Tensor:
+        r = residuals(x, torch.ones(len(p), dtype=torch.bool)).detach()
+        return torch.maximum(r[:, :2].norm(dim=-1), r[:, 2:].norm(dim=-1))
+
+    x = solve(torch.zeros(7, dtype=torch.float64), torch.ones(len(p), dtype=torch.bool))
+    for _ in range(reselect):
+        keep = errors(x) < threshold
+        if int(keep.sum()) < 3:
+            break
+        x = solve(x, keep)
+    R, t, s = _rotation(x[:3]).detach(), x[3:6].detach(), float(torch.exp(x[6]))
+    # D(X) = s R (X − c) + c + t
+    return Sim3(s, R, c + t - s * (R @ c)), errors(x)
+
+
+def _blur(img: Tensor, sigma: float) -> Tensor:
+    """[C, H, W, K] images blurred by a Gaussian of `sigma` pixels (separable; unchanged for sigma 0)."""
+    if sigma <= 0:
+        return img
+    r = max(1, int(3 * sigma))
+    k = torch.exp(-0.5 * (torch.arange(-r, r + 1, dtype=img.dtype) / sigma) ** 2)
+    k = k / k.sum()
+    C, H, W, K = img.shape
+    x = img.permute(0, 3, 1, 2).reshape(C * K, 1, H, W)
+    x = torch.nn.functional.conv2d(torch.nn.functional.pad(x, (r, r, 0, 0), mode="replicate"), k.view(1, 1, 1, -1))
+    x = torch.nn.functional.conv2d(torch.nn.functional.pad(x, (0, 0, r, r), mode="replicate"), k.view(1, 1, -1, 1))
+    return x.reshape(C, K, H, W).permute(0, 2, 3, 1)
+
+
+def _gradients(img: Tensor) -> tuple[Tensor, Tensor]:
+    """Central differences of [C, H, W, K] images along x and y (zero at the border)."""
+    gx, gy = torch.zeros_like(img), torch.zeros_like(img)
+    gx[:, :, 1:-1] = (img[:, :, 2:] - img[:, :, :-2]) / 2
+    gy[:, 1:-1] = (img[:, 2:] - img[:, :-2]) / 2
+    return gx, gy
+
+
+def photometric_step(t_render, s_render, cams: PinholeCameras, centre: Tensor, sigma: float, min_alpha: float,
+                     max_step: float, huber: float = 0.05) -> tuple[Sim3 | None, dict]:
+    """One Gauss–Newton step of direct photometric alignment: the residual D (moved source → target) that, to
+    first order, makes the source renders equal the target renders where both are opaque.
+
+    Moving the source by D moves the surface point X seen at pixel p (from the source's depth render) to D X,
+    which projects at p + J(p) δ, δ = (rotation ω [3], translation τ [3], log scale σ) about `centre` [3]; so
+    I_s'(p) ≈ I_s(p) − ∇I · J(p) δ, and δ solves the Huber-weighted least squares of I_s − I_t − ∇I J δ, ∇I the
+    mean of both images' gradients (symmetric, more accurate than either). Images blurred by `sigma` pixels
+    first (a wider basin for larger residuals). -> (D or None when too few pixels, stats)
+    """
+    It, Is = _blur(t_render.rgb.double(), sigma), _blur(s_render.rgb.double(), sigma)
+    gx_t, gy_t = _gradients(It)
+    gx_s, gy_s = _gradients(Is)
+    gx, gy = (gx_t + gx_s) / 2, (gy_t + gy_s) / 2
+    depth = s_render.depth[..., 0].double()
+    ok = (t_render.alpha[..., 0] >= min_alpha) & (s_render.alpha[..., 0] >= min_alpha) & (depth > 0)
+    pad = torch.nn.functional.pad(depth[:, None], (1, 1, 1, 1), mode="replicate")
+    local = torch.nn.functional.max_pool2d(pad, 3, 1) + torch.nn.functional.max_pool2d(-pad, 3, 1)
+    ok &= local[:, 0] < max_step * depth
+    ok[:, :2] = ok[:, -2:] = False
+    ok[:, :, :2] = ok[:, :, -2:] = False
+    c, v, u = torch.nonzero(ok, as_tuple=True)
+    if len(c) < 100:
+        return None, {"pixels": int(len(c))}
+    K = cams.K.double()[c]
+    c2w = cams.c2w.double()[c]
+    z = depth[c, v, u]
+    pix = torch.stack((u.double() + 0.5, v.double() + 0.5, torch.ones_like(z)), -1)
+    Xc = torch.linalg.solve(K, pix[..., None])[..., 0] * z[:, None]  # camera frame
+    X = torch.einsum("mij,mj->mi", c2w[:, :3, :3], Xc) + c2w[:, :3, 3]
+    Rcw = c2w[:, :3, :3].transpose(1, 2)
+    # dX/dδ in the world: rotation −[X−c]×, translation I, log scale X−c.
+    d = X - centre
+    zero = torch.zeros_like(d[:, 0])
+    skew = torch.stack((torch.stack((zero, d[:, 2], -d[:, 1]), -1), torch.stack((-d[:, 2], zero, d[:, 0]), -1),
+                        torch.stack((d[:, 1], -d[:, 0], zero), -1)), 1)  # −[d]×
+    dX = torch.cat((skew, torch.eye(3, dtype=d.dtype).expand(len(d), 3, 3), d[:, :, None]), -1)  # [M, 3, 7]
+    fx, fy = K[:, 0, 0], K[:, 1, 1]
+    x, y, zc = Xc[:, 0], Xc[:, 1], Xc[:, 2]
+    Jpi = torch.zeros(len(z), 2, 3, dtype=torch.float64)
+    Jpi[:, 0, 0], Jpi[:, 0, 2] = fx / zc, -fx * x / zc**2
+    Jpi[:, 1, 1], Jpi[:, 1, 2] = fy / zc, -fy * y / zc**2
+    Ju = Jpi @ Rcw @ dX  # [M, 2, 7] pixel motion per parameter
+    g = torch.stack((gx[c, v, u], gy[c, v, u]), -1)  # [M, 3 channels, 2]
+    A = (g @ Ju).reshape(-1, 7)  # [3M, 7]
+    r = (Is[c, v, u] - It[c, v, u]).reshape(-1)
+    w = torch.where(r.abs() <= huber, torch.ones_like(r), huber / r.abs().clamp_min(1e-12))
+    N = A.T @ (w[:, None] * A)
+    delta = torch.linalg.solve(N + 1e-9 * torch.diag(N.diagonal()), A.T @ (w * r))
+    R = _rotation(delta[:3])
+    sc = float(torch.exp(delta[6]))
+    D = Sim3(sc, R, centre + delta[3:6] - sc * (R @ centre))
+    return D, {"pixels": int(len(c)), "photometric_residual": float(r.abs().mean())}
+
+
+def _solve_sfm(keypoints_t, keypoints_s, matches_idx, cams, keep_idx, cfg: FineConfig) -> tuple[Sim3 | None, dict]:
+    from siren_ns.registration.sfm_align import SfmConfig, sfm_align
+
+    kps, pairs, n = [], {}, len(keep_idx)
+    for k in range(n):
+        kps.append(keypoints_t[k][0])
+    for k in range(n):
+        kps.append(keypoints_s[k][0])
+    for k, m in enumerate(matches_idx):
+        if len(m):
+            pairs[(k, n + k)] = m
+    # Neighbouring poses of one map share much of what they see: their matches tie the model together.
+    for k in range(n):
+        for j in range(k + 1, n):
+            for off, kp in ((0, keypoints_t), (n, keypoints_s)):
+                m = mutual_ratio_matches(kp[k][1], kp[j][1], cfg.features.ratio)
+                if len(m) >= 15:
+                    pairs[(off + k, off + j)] = m
+    c2w = cams.c2w[keep_idx].double().numpy()
+    res = sfm_align(kps, pairs, np.array([0] * n + [1] * n), np.concatenate((c2w, c2w)),
+                    cams.K[0].double().numpy(), cams.width, cams.height, SfmConfig())
+    stats = {"registered": list(res.registered), "points": res.points, "reprojection_error": res.reprojection_error,
+             "centre_residual": res.centre_residual, "sfm_reason": res.reason}
+    if res.T_0_1 is not None:
+        stats["inliers"] = res.points
+    return res.T_0_1, stats
+
+
+def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineConfig,
+           progress: Callable[[str], None] = lambda stage: None) -> FineResult:
+    """T_target_source refined from the coarse estimate (see the module's docstring). Never raises for lack of
+    overlap or matches: the coarse transform is kept, with the reason."""
+    t0 = time.perf_counter()
+    seconds: dict = {}
+    ext = target.robust_extent()
+    source, target = source.to("cpu"), target.to("cpu")
+
+    def keep_coarse(reason: str, views: dict, rounds: list, cost: float = float("nan")) -> FineResult:
+        seconds["total"] = time.perf_counter() - t0
+        return FineResult(T_coarse, False, False, reason, views, rounds, cost, cost, seconds)
+
+    focus = overlap_points(source, target, T_coarse, cfg.overlap_radius * ext, cfg.min_opacity)
+    if len(focus) < 20:
+        return keep_coarse(f"only {len(focus)} target Gaussians lie next to the moved source: no overlap to render",
+                           {"planned": 0, "kept": 0}, [])
+    cams, centre, R, lo, hi = overlap_views(focus, cfg.views, cfg.width, cfg.height, cfg.enlarge, cfg.distances,
+                                            cfg.fov_x_deg, seed=cfg.seed + 2)
+    opaque = lambda m: m.select(m.opacities >= cfg.min_opacity).without_features()  # noqa: E731
+    tgt = opaque(crop_to_box(target, centre, R, lo, hi))
+    focus_centre = focus.mean(0)
+    from scipy.spatial import cKDTree
+
+    from siren_ns.registration.polish import alignment_cost
+
+    tree = cKDTree(tgt.means.double().numpy())
+    src_points = source.means[source.opacities >= cfg.min_opacity].double()
+    src_points = src_points[((T_coarse.apply(src_points) - centre) @ R >= lo).all(-1)
+                            & ((T_coarse.apply(src_points) - centre) @ R <= hi).all(-1)]
+    geometric_cost = lambda T: alignment_cost(tree, src_points, T, cfg.geometric_distance * ext)  # noqa: E731
+
+    def render_source(T: Sim3):
+        moved = opaque(crop_to_box(source.transformed(T), centre, R, lo, hi))
+        with torch.no_grad():
+            return render_map(moved, cams)
+
+    progress(f"fine stage: rendering both maps at {len(cams)} poses")
+    t = time.perf_counter()
+    with torch.no_grad():
+        t_render = render_map(tgt, cams)
+    s_render = render_source(T_coarse)
+    seconds["render"] = time.perf_counter() - t
+
+    # Pose filter: both maps draw enough of the view, and their renders look alike.
+    drawn_t = (t_render.alpha[..., 0] > 0.5).flatten(1).float().mean(1)
+    drawn_s = (s_render.alpha[..., 0] > 0.5).flatten(1).float().mean(1)
+    keep = (drawn_t >= cfg.min_drawn) & (drawn_s >= cfg.min_drawn)
+    views = {"planned": len(cams), "too_little_drawn": int((~keep).sum())}
+    encoder_name = target.encoder if target.encoder else "xfeat"
+    try:
+        from siren_ns.semantics import get_encoder
+
+        enc = get_encoder(encoder_name)
+        both = (t_render.alpha[..., 0] > 0.5) & (s_render.alpha[..., 0] > 0.5)
+        sim = (_pooled_embeddings(enc, t_render.rgb, both) * _pooled_embeddings(enc, s_render.rgb, both)).sum(-1)
+        views["similarity"] = [round(float(x), 3) for x in sim]
+        dissimilar = keep & (sim < cfg.min_similarity)
+        views["dissimilar"] = int(dissimilar.sum())
+        keep &= ~dissimilar
+        views["embedding"] = enc.name
+    except Exception as e:  # noqa: BLE001 - the filter is an aid; without an encoder every drawn pose stays
+        views["embedding"] = f"none ({type(e).__name__}: {e})"
+    keep_idx = torch.nonzero(keep).squeeze(-1).tolist()
+    views["kept"] = len(keep_idx)
+    if len(keep_idx) < 2:
+        cost0, _ = photometric_cost(t_render, s_render)
+        return keep_coarse(f"only {len(keep_idx)} of {len(cams)} poses show both maps alike (too little drawn: "
+                           f"{views['too_little_drawn']}, dissimilar: {views.get('dissimilar', 0)})", views, [], cost0)
+
+    if cfg.solver == "sfm" and cfg.features.method != "sift":
+        raise ValueError("the 'sfm' fine solver needs SIFT features (--fine-stage.features.method sift)")
+    t = time.perf_counter()
+    kp_t = []
+    if cfg.features.method == "sift":
+        progress(f"fine stage: SIFT keypoints of {len(keep_idx)} target renders")
+        kp_t = [extract(t_render.rgb[c], cfg.features) for c in keep_idx]
+    elif cfg.features.method != "flow":
+        raise ValueError(f"unknown local feature method {cfg.features.method!r}: expected 'flow' or 'sift'")
+    seconds["features"] = time.perf_counter() - t
+
+    g = torch.Generator().manual_seed(cfg.seed)
+    rounds: list[dict] = []
+    estimates: list[tuple[float, Sim3]] = []
+    T = T_coarse
+    confirmed = False
+    stop = "rounds exhausted"
+    for k in range(cfg.rounds + 1):
+        if k > 0:
+            progress(f"fine stage: round {k}: re-rendering the source")
+            t = time.perf_counter()
+            s_render = render_source(T)
+            seconds["render"] += time.perf_counter() - t
+        rendered = T
+        cost, pixels = photometric_cost(t_render, s_render)
+        gcost = geometric_cost(T)
+        estimates.append((cost, gcost, T))
+        info: dict = {"cost": cost, "geometric_cost": gcost, "pixels": pixels}
+        rounds.append(info)
+        if k > 0 and (cost > estimates[-2][0] or gcost > estimates[-2][1]):
+            stop = f"round {k} raised the alignment cost"
+            break
+        if k == cfg.rounds:
+            break
+        t = time.perf_counter()
+        if cfg.solver == "photometric":
+            sigma = cfg.blur_pixels[min(k, len(cfg.blur_pixels) - 1)]
+            progress(f"fine stage: round {k + 1}: direct photometric step (blur {sigma} px)")
+            D, stats = photometric_step(_subset(t_render, keep_idx), _subset(s_render, keep_idx), cams[keep_idx],
+                                        focus_centre, sigma, cfg.min_alpha, cfg.max_depth_step)
+            stats["inliers"] = stats["pixels"]
+            seconds["solve"] = seconds.get("solve", 0.0) + time.perf_counter() - t
+        elif cfg.features.method == "sift":
+            kp_s = [extract(s_render.rgb[c], cfg.features) for c in keep_idx]
+            m_idx = [mutual_ratio_matches(a[1], b[1], cfg.features.ratio) for a, b in zip(kp_t, kp_s)]
+            matches = [(a[0][m[:, 0]], b[0][m[:, 1]]) for a, b, m in zip(kp_t, kp_s, m_idx)]
+            info["keypoints"] = int(sum(len(a[0]) for a in kp_s))
+        else:
+            both = (t_render.alpha[..., 0] > 0.5) & (s_render.alpha[..., 0] > 0.5)
+            matches = [flow_matches(t_render.rgb[c], s_render.rgb[c], both[c], cfg.features) for c in keep_idx]
+        if cfg.solver != "photometric":
+            info["matches"] = int(sum(len(m[0]) for m in matches))
+            if matches and info["matches"]:
+                disp = np.concatenate([np.linalg.norm(a - b, axis=1) for a, b in matches if len(a)])
+                info["matches_within_2px"] = float((disp < 2.0).mean())
+            seconds["features"] += time.perf_counter() - t
+            t = time.perf_counter()
+            progress(f"fine stage: round {k + 1}: solving the residual ({cfg.solver})")
+            if cfg.solver == "depth":
+                D, stats = _solve_depth(matches, t_render, s_render, cams, keep_idx, cfg, ext, g)
+            elif cfg.solver == "sfm":
+                D, stats = _solve_sfm(kp_t, kp_s, m_idx, cams, keep_idx, cfg)
+            else:
+                raise ValueError(f"unknown fine solver {cfg.solver!r}: expected 'depth', 'photometric' or 'sfm'")
+            seconds["solve"] = seconds.get("solve", 0.0) + time.perf_counter() - t
+        info.update(stats)
+        if D is None:
+            stop = f"round {k + 1}: the matches gave no residual ({stats})"
+            break
+        angle, shift = _update_size(D, focus_centre, ext)
+        info.update(update_deg=angle, update_translation=shift, update_scale=D.s)
+        n_inl, frac = stats.get("inliers", 0), stats.get("inlier_fraction", 1.0)
+        if n_inl < cfg.min_inliers or frac < cfg.min_inlier_fraction:
+            stop = (f"round {k + 1}: {n_inl} matches ({frac:.0%}) agree with a residual (at least {cfg.min_inliers} "
+                    f"and {cfg.min_inlier_fraction:.0%} needed)")
+            break
+        if angle > cfg.max_update_deg or shift > cfg.max_update_translation:
+            stop = (f"round {k + 1}: the residual ({angle:.2f}°, {shift:.1%} of the extent) is too large to be a "
+                    f"refinement")
+            break
+        confirmed = True
+        T = D @ T
+        if angle < cfg.tolerance_deg and shift < cfg.tolerance_translation:
+            stop = f"converged in round {k + 1}"
+            break
+
+    # Never worse: a refinement replaces the coarse transform only if it lowers the photometric cost and does
+    # not raise the geometric one (the objective the coarse stage's ICP polish minimised).
+    cost_before, gcost_before, _ = estimates[0]
+    better = [e for e in estimates[1:] if e[0] < cost_before and e[1] <= gcost_before]
+    best_cost, best_gcost, best_T = min(better, key=lambda e: e[0]) if better else estimates[0]
+    if best_T is not T_coarse and cfg.polish.enabled:
+        # The renders' optimum lies within tenths of a degree of the truth on real maps; ICP on the centres,
+        # started there, is point-accurate (its basin is narrow, which the fine stage has just entered).
+        progress("fine stage: polishing the refined transform with scaled ICP")
+        pr = polish_icp(src_points, tgt.means.double(), best_T, ext,
+                        cfg.polish)
+        if pr.accepted:
+            best_T = pr.T_target_source
+            best_gcost = geometric_cost(best_T)
+        stop += ", polished by ICP" if pr.accepted else ", ICP polish not kept"
+    refined = best_T is not T_coarse
+    if best_T is not rendered:
+        s_render = render_source(best_T)
+    progress("fine stage: checking that both maps' renders agree")
+    agreement = render_agreement(t_render, s_render, keep_idx, cfg.features)
+    confirmed = confirmed and agreement >= cfg.min_render_agreement
+    costs = (f"photometric cost {cost_before:.4f} → {best_cost:.4f}, geometric {gcost_before:.4f} → "
+             f"{best_gcost:.4f}")
+    if refined:
+        reason = f"refined ({stop}; {costs})"
+    elif not confirmed:
+        reason = (f"the coarse transform is kept, but the renders cannot confirm it ({stop}; "
+                  f"{agreement:.0%} of the overlap's pixels agree, at least {cfg.min_render_agreement:.0%} needed)")
+    else:
+        reason = f"the coarse transform is kept: no refinement lowered both alignment costs ({stop})"
+    views["render_agreement"] = agreement
+    seconds["total"] = time.perf_counter() - t0
+    return FineResult(best_T, refined, confirmed, reason, views, rounds, cost_before, best_cost, seconds,
+                      agreement)

@@ -1,0 +1,154 @@
+"""The fine photometric stage: its kernels against slow references, and the stage on perturbed map pairs."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from siren_ns.bench.pairs import SUITES, make_registration_pair
+from siren_ns.geometry.metrics import rotation_error_deg, scale_error_pct, translation_error_pct
+from siren_ns.geometry.sim3 import Sim3
+from siren_ns.registration import fine as F
+from siren_ns.registration.local_features import LocalFeatureConfig, flow_matches
+from siren_ns.render.cameras import PinholeCameras, intrinsics, look_at
+
+
+def _skew(w):
+    return torch.tensor([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]], dtype=torch.float64)
+
+
+@pytest.mark.parametrize("w", [[0.0, 0.0, 0.0], [1e-7, -2e-7, 3e-7], [0.3, -0.2, 0.5], [2.0, 1.0, -0.5]])
+def test_rotation_is_the_matrix_exponential(w):
+    w = torch.tensor(w, dtype=torch.float64)
+    torch.testing.assert_close(F._rotation(w), torch.linalg.matrix_exp(_skew(w)), atol=1e-12, rtol=0)
+
+
+def _cameras(n=4, width=64, height=48):
+    eye = torch.tensor([[3.0 * math.cos(a), 3.0 * math.sin(a), 1.0] for a in torch.linspace(0, 2, n)], dtype=torch.float64)
+    c2w = look_at(eye, torch.zeros_like(eye), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    return PinholeCameras(c2w.float(), intrinsics(60.0, width, height).expand(n, 3, 3).clone(), width, height)
+
+
+def test_lift_keypoints_inverts_the_projection_and_rejects_edges():
+    cams = _cameras(1)
+    K, c2w = cams.K[0].double(), cams.c2w[0].double()
+    depth = torch.full((48, 64), 2.5)
+    depth[:, 40:] = 4.0  # a depth step at x = 40
+    alpha = torch.ones(48, 64)
+    alpha[:10] = 0.2  # faint at the top
+    xy = np.array([[10.3, 20.7], [39.6, 25.5], [50.2, 30.1], [20.5, 5.5]], np.float32)
+    pts, ok = F.lift_keypoints(xy, depth, alpha, c2w, K, 0.5, 0.05)
+    assert ok.tolist() == [True, False, True, False]  # the second sits on the step, the fourth is faint
+    for (x, y), p, z in zip(xy[ok.numpy()], pts[ok], (2.5, 4.0)):  # reference: project back, one point at a time
+        cam = torch.linalg.inv(c2w) @ torch.cat((p, torch.ones(1, dtype=torch.float64)))
+        assert abs(cam[2].item() - z) < 1e-9
+        uv = K @ (cam[:3] / cam[2])
+        assert abs(uv[0].item() - x) < 1e-4 and abs(uv[1].item() - y) < 1e-4
+
+
+def test_reprojection_refinement_recovers_a_known_residual_despite_outliers():
+    g = torch.Generator().manual_seed(0)
+    cams = _cameras(4, 640, 480)  # 0.1 px of noise is then about 0.01° a match
+    X = (torch.rand(400, 3, generator=g, dtype=torch.float64) - 0.5) * 1.5  # target points
+    c = X.mean(0)
+    R = F._rotation(torch.tensor([0.01, -0.02, 0.015], dtype=torch.float64))
+    D_true = Sim3(1.02, R, c + torch.tensor([0.01, -0.02, 0.005], dtype=torch.float64) - 1.02 * R @ c)
+    P = D_true.inverse().apply(X)  # the moved source's points
+    view = torch.arange(400) % 4
+    w2c = torch.linalg.inv(cams.c2w.double())[view]
+    K = cams.K.double()[view]
+    xy_t = F._project(X, w2c, K) + 0.1 * torch.randn(400, 2, generator=g, dtype=torch.float64)
+    xy_s = F._project(P, w2c, K) + 0.1 * torch.randn(400, 2, generator=g, dtype=torch.float64)
+    bad = torch.arange(400) < 60  # 15 % outliers, pixels far off
+    xy_s[bad] += 8 * torch.randn(60, 2, generator=g, dtype=torch.float64)
+    D, err = F.refine_reprojection(P, X, xy_s, xy_t, view, cams, threshold=2.0)
+    assert rotation_error_deg(D.R, D_true.R) < 0.02 and abs(D.s / D_true.s - 1) < 1e-3
+    assert (D.apply(P[~bad]) - X[~bad]).norm(dim=-1).max() < 5e-3
+    assert (err[~bad] < 2.0).float().mean() > 0.98 and (err[bad] > 2.0).float().mean() > 0.8
+
+
+def test_flow_matches_recover_a_subpixel_shift():
+    g = torch.Generator().manual_seed(1)
+    base = torch.nn.functional.interpolate(torch.rand(1, 3, 24, 32, generator=g), (96, 128), mode="bicubic",
+                                           align_corners=False).clamp(0, 1)[0]
+    shift = (2.4, -1.3)
+    grid_y, grid_x = torch.meshgrid(torch.arange(96.0), torch.arange(128.0), indexing="ij")
+    grid = torch.stack(((grid_x - shift[0]) / 127 * 2 - 1, (grid_y - shift[1]) / 95 * 2 - 1), -1)
+    moved = torch.nn.functional.grid_sample(base[None], grid[None], mode="bicubic", align_corners=True)[0]
+    a, b = base.permute(1, 2, 0), moved.permute(1, 2, 0).clamp(0, 1)
+    mask = torch.zeros(96, 128, dtype=torch.bool)
+    mask[12:-12, 12:-12] = True
+    xy_a, xy_b = flow_matches(a, b, mask, LocalFeatureConfig())
+    assert len(xy_a) > 0.5 * int(mask[2::4, 2::4].sum())
+    d = xy_b - xy_a
+    assert np.abs(np.median(d, 0) - np.array(shift)).max() < 0.15
+    assert (np.linalg.norm(d - np.array(shift), axis=1) < 0.5).mean() > 0.9
+
+
+@pytest.fixture(scope="module")
+def self_pair():
+    """One generated map and itself moved by a known Sim(3): at the truth both render identically."""
+    cfg = SUITES["easy"](0)
+    pair = make_registration_pair(dataclasses.replace(cfg, scene=dataclasses.replace(cfg.scene, n_gaussians=6000)))
+    target = pair.target.without_features()
+    T_true = Sim3(1.7, F._rotation(torch.tensor([0.2, -0.4, 1.0], dtype=torch.float64)),
+                  torch.tensor([3.0, -1.0, 2.0], dtype=torch.float64))
+    return target.transformed(T_true.inverse()), target, T_true
+
+
+def _perturbed(source, target, T_true, deg, shift):
+    ext = target.robust_extent()
+    c = target.means.double().mean(0)
+    R = F._rotation(torch.nn.functional.normalize(torch.tensor([0.3, -0.5, 0.8], dtype=torch.float64), dim=0)
+                    * math.radians(deg))
+    return Sim3(1.01, R, c - 1.01 * R @ c + shift * ext * torch.tensor([0.6, 0.0, -0.8], dtype=torch.float64)) @ T_true
+
+
+def _errors(T, T_true, source, target):
+    return (rotation_error_deg(T.R, T_true.R), translation_error_pct(T, T_true, source.means.double(),
+                                                                      target.robust_extent()), scale_error_pct(T, T_true))
+
+
+@pytest.mark.parametrize("solver", ["depth", "photometric"])
+def test_fine_stage_brings_a_perturbed_transform_back(self_pair, solver):
+    source, target, T_true = self_pair
+    start = _perturbed(source, target, T_true, 3.0, 0.02)
+    cfg = F.FineConfig(views=8, width=160, height=120, solver=solver, rounds=4)
+    res = F.refine(source, target, start, cfg)
+    re, te, se = _errors(res.T_target_source, T_true, source, target)
+    assert res.refined and res.confirmed and res.render_agreement > 0.5
+    assert re < 0.1 and te < 0.1 and se < 0.1, (re, te, se, res.reason)
+    assert res.cost_after < res.cost_before
+    assert len(res.rounds) >= 2 and res.rounds[0]["update_deg"] > 1.0
+
+
+def test_fine_stage_keeps_a_transform_it_cannot_confirm(self_pair):
+    source, target, T_true = self_pair
+    wrong = _perturbed(source, target, T_true, 90.0, 0.0)
+    res = F.refine(source, target, wrong, F.FineConfig(views=6, width=96, height=72))
+    assert not res.refined and not res.confirmed
+    assert res.T_target_source is wrong and "confirm" in res.reason
+
+
+def test_fine_stage_without_overlap_says_so(self_pair):
+    source, target, T_true = self_pair
+    far = Sim3(T_true.s, T_true.R, T_true.t + 100 * target.robust_extent())
+    res = F.refine(source, target, far, F.FineConfig(views=4, width=64, height=48))
+    assert not res.refined and not res.confirmed and "no overlap" in res.reason
+
+
+def test_register_pair_with_the_fine_stage_rechecks_trust_on_the_result():
+    from siren_ns.registration.pipeline import CoarseConfig, register_pair
+
+    cfg = SUITES["easy"](1)
+    pair = make_registration_pair(dataclasses.replace(cfg, scene=dataclasses.replace(cfg.scene, n_gaussians=6000)))
+    res = register_pair(pair.source, pair.target, CoarseConfig(route="semantic"),
+                        fine=F.FineConfig(views=6, width=128, height=96))
+    assert res.trusted and res.fine["confirmed"] and "T_target_source_coarse" in res.fine
+    re, te, _ = _errors(res.T_target_source, pair.T_target_source, pair.source, pair.target)
+    assert re < 0.5 and te < 0.5
+    assert res.seconds["fine"] > 0
