@@ -79,6 +79,8 @@ for r in $RUNS; do
         --opt semantic_field.fused=true --sync-steps 3 --profile 3 --memory-steps "$MEM_STEPS" ;;
     graph_on) ITERS=$VITERS bench graph_on "$VARIANT_NEED" --methods semantic-splatfacto --timeout "$TIMEOUT" \
       --set semantic_cuda_graph=true --sync-steps 3 --profile 3 --memory-steps "$MEM_STEPS" ;;
+    graph_off) ITERS=$VITERS bench graph_off "$VARIANT_NEED" --methods semantic-splatfacto --timeout "$TIMEOUT" \
+      --set semantic_cuda_graph=false --sync-steps 3 --profile 3 --memory-steps "$MEM_STEPS" ;;  # eager (the default is graphs)
     nerfstudio_grid) bench nerfstudio_grid "$VARIANT_NEED" --methods semantic-splatfacto --timeout "$TIMEOUT" --set field_implementation=nerfstudio ;;
     every2) bench every2 "$VARIANT_NEED" --methods semantic-splatfacto --timeout "$TIMEOUT" --set semantic_every=2 ;;
     log17) bench log17 "$VARIANT_NEED" --methods semantic-splatfacto --timeout "$TIMEOUT" --set hash_log2_size=17 ;;

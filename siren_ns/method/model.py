@@ -159,11 +159,11 @@ class SemanticSplatfactoModelConfig(SplatfactoModelConfig):
     field_implementation: str = "auto"
     """Semantic field: 'auto' (tinycudann when importable on CUDA, else 'torch'), 'tcnn', 'torch' (our
     vectorised hash grid) or 'nerfstudio' (nerfstudio's torch hash grid, slower; same state dict as 'torch')."""
-    semantic_cuda_graph: bool = False
+    semantic_cuda_graph: bool = True
     """On CUDA, replay the semantic field and loss (forward and backward) as CUDA graphs when the loss
     does not move the geometry: the same arithmetic in two launches instead of dozens. Falls back to
-    eager if capture fails. Off by default until it has been checked and timed on a GPU
-    (tests/test_gpu_parity.py, scripts/device_semantic_speed.sh)."""
+    eager if capture fails. Measured on an H200 (scripts/device_semantic_speed.sh): 11.1 vs 12.7 ms a
+    step, about 100 MiB more peak memory; tests/test_gpu_parity.py checks it against eager."""
     hash_levels: int = 16
     """Hash-grid levels."""
     hash_min_res: int = 16
