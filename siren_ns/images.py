@@ -15,10 +15,23 @@ def to_uint8(img: Tensor) -> np.ndarray:
 
 
 def save_png(path, img: Tensor) -> None:
-    """Write an [H, W, 3] RGB float image as PNG, atomically."""
+    """Write an [H, W, 3] RGB (or [H, W, 4] RGBA, straight alpha) float image as PNG, atomically."""
     import cv2
 
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(to_uint8(img)[..., ::-1]))
+    arr = to_uint8(img)
+    arr = arr[..., ::-1] if arr.shape[-1] == 3 else arr[..., [2, 1, 0, 3]]  # OpenCV's BGR(A)
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(arr))
+    if not ok:
+        raise RuntimeError(f"PNG encoding failed for {path}")
+    write_bytes_atomic(path, buf.tobytes())
+
+
+def save_mask_png(path, mask: Tensor) -> None:
+    """Write an [H, W] boolean mask as a one-channel PNG (255 where true), atomically: nerfstudio's
+    per-image "mask_path" format."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(mask.detach().cpu().numpy().astype(np.uint8) * 255))
     if not ok:
         raise RuntimeError(f"PNG encoding failed for {path}")
     write_bytes_atomic(path, buf.tobytes())

@@ -1,1 +1,1 @@
-"""Command-line tools: ns-siren-register."""
+"""Command-line tools: ns-siren-register, ns-siren-finetune."""

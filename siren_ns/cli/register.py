@@ -22,6 +22,7 @@ from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.io import MapReadError, read_map, write_ply
 from siren_ns.io.atomic import write_text_atomic
+from siren_ns.io.fused_record import FusedRecord, Submap, write_fused_record
 from siren_ns.io.run_writer import write_nerfstudio_run
 from siren_ns.registration.frames import in_data_frames
 from siren_ns.registration.fuse import FuseConfig, fuse
@@ -269,7 +270,13 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
             config = write_nerfstudio_run(fused, out, cfg.experiment, n_views=cfg.dataset_views,
                                           width=cfg.view_width, height=cfg.view_height)
             run_dir = config.parent
-        fused_info = {"gaussians": len(fused), "config": str(config), "ply": str(out / "fused.ply")}
+            # What ns-siren-finetune needs, in the run folder so that it travels with the run.
+            submaps = [Submap(Path(p).resolve(), Sim3.identity() if k == 0 else results[k - 1].T_target_source,
+                              len(m), str(p)) for k, (p, m) in enumerate(zip(paths, maps))]
+            record = write_fused_record(FusedRecord(submaps, 0, cfg.drop_invalid, (out / "transform.json").resolve()),
+                                        run_dir)
+        fused_info = {"gaussians": len(fused), "config": str(config), "ply": str(out / "fused.ply"),
+                      "record": str(record)}
         doc = {
             "siren_ns_version": package_version("siren-ns"),
             "method": "SIREN-R" if cfg.method == "r" else "SIREN-NR",

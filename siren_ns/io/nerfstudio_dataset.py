@@ -63,20 +63,36 @@ def write_rendered_dataset(
             rgb = render_map(gmap, cam, backgrounds=None if bg is None else bg[i : i + 1]).rgb[0]
         name = f"images/frame_{i:05d}.png"
         save_png(out_dir / name, rgb)
-        K = cam.K[0].double()
-        frames.append({
-            "file_path": name,
-            "transform_matrix": (cam.c2w[0].double() @ OPENCV_TO_OPENGL).tolist(),
-            "fl_x": K[0, 0].item(), "fl_y": K[1, 1].item(), "cx": K[0, 2].item(), "cy": K[1, 2].item(),
-            "w": cameras.width, "h": cameras.height,
-        })
-    meta = {"camera_model": "PINHOLE", "frames": frames}
+        frames.append(frame_entry(name, cam.c2w[0], cam.K[0], cameras.width, cameras.height))
+    ply = None
     if n_seed_points > 0:
         g = torch.Generator().manual_seed(seed)
         idx = torch.randperm(len(gmap), generator=g)[: min(n_seed_points, len(gmap))]
         sub = gmap.select(idx)
         write_point_cloud_ply(out_dir / "sparse_pc.ply", sub.means, sh_to_rgb(sub.sh_dc))
-        meta["ply_file_path"] = "sparse_pc.ply"
-    path = out_dir / "transforms.json"
+        ply = "sparse_pc.ply"
+    return write_transforms(out_dir, frames, ply)
+
+
+def frame_entry(file_path: str, c2w: torch.Tensor, K: torch.Tensor, width: int, height: int, **extra) -> dict:
+    """One frame of a nerfstudio transforms.json: image `file_path` (relative to the dataset folder) seen by a
+    pinhole camera. c2w: [4, 4] camera-to-world, OpenCV axes (written in OpenGL axes, as nerfstudio expects);
+    K: [3, 3] intrinsics in pixels. `extra` keys are added as they are (e.g. "mask_path")."""
+    K = K.detach().cpu().double()
+    return {
+        "file_path": file_path,
+        "transform_matrix": (c2w.detach().cpu().double() @ OPENCV_TO_OPENGL).tolist(),
+        "fl_x": K[0, 0].item(), "fl_y": K[1, 1].item(), "cx": K[0, 2].item(), "cy": K[1, 2].item(),
+        "w": int(width), "h": int(height), **extra,
+    }
+
+
+def write_transforms(out_dir, frames: list, ply_file_path: Optional[str] = None) -> Path:
+    """Write OUT_DIR/transforms.json (PINHOLE cameras) listing `frames` (`frame_entry` dicts), atomically.
+    -> its path"""
+    meta = {"camera_model": "PINHOLE", "frames": frames}
+    if ply_file_path is not None:
+        meta["ply_file_path"] = ply_file_path
+    path = Path(out_dir) / "transforms.json"
     write_text_atomic(path, json.dumps(meta, indent=2))
     return path

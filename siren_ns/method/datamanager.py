@@ -73,6 +73,9 @@ class SemanticDatamanagerConfig(FullImageDatamanagerConfig):
     points_cache_dir: Optional[Path] = None
     """Where triangulated points are cached (keyed by the training images' pixels, their cameras and the
     settings); default: a 'points' folder inside feature_cache_dir."""
+    semantic_targets: bool = True
+    """Serve each image's encoder features, the semantic field's targets. False: images only, and no encoder is
+    built or run (a map that carries baked features and trains no field, such as a fused map being finetuned)."""
     scene_box_from_points: bool = False
     """Replace the dataparser's scene box (a cube of side 2·scene_scale about the origin) by a cube around
     the seed points (their 2-98 % box, enlarged by 25 %): the semantic field's hash grid then covers the
@@ -90,9 +93,10 @@ class SemanticDatamanager(FullImageDatamanager):
         self.train_dataset.metadata["semantic_encoder"] = config.encoder
         if test_mode == "val":  # training: fail on bad images or missing weights now, not at step 0
             _check_images(self.train_dataparser_outputs.image_filenames)
-            # The pipeline hands this metadata to the model, which sizes its field from it.
-            self.train_dataset.metadata["semantic_dim"] = self.encoder.dim
-            self.train_features  # noqa: B018 - computed (or read from the cache) before step 0
+            if config.semantic_targets:
+                # The pipeline hands this metadata to the model, which sizes its field from it.
+                self.train_dataset.metadata["semantic_dim"] = self.encoder.dim
+                self.train_features  # noqa: B018 - computed (or read from the cache) before step 0
             meta = self.train_dataparser_outputs.metadata
             if config.triangulate_points and meta.get("points3D_xyz") is None:
                 # The pipeline reads seed points from here after the datamanager is built.
@@ -184,10 +188,12 @@ class SemanticDatamanager(FullImageDatamanager):
 
     def next_train(self, step: int) -> Tuple[Cameras, Dict]:
         camera, data = super().next_train(step)
-        data["semantic_features"] = self.train_features[data["image_idx"]]
+        if self.config.semantic_targets:
+            data["semantic_features"] = self.train_features[data["image_idx"]]
         return camera, data
 
     def next_eval_image(self, step: int) -> Tuple[Cameras, Dict]:
         camera, data = super().next_eval_image(step)
-        data["semantic_features"] = self.eval_features[data["image_idx"]]
+        if self.config.semantic_targets:
+            data["semantic_features"] = self.eval_features[data["image_idx"]]
         return camera, data

@@ -1,0 +1,262 @@
+"""ns-siren-finetune: clean and improve a fused map by training it further on views rendered from its submaps.
+
+    ns-siren-finetune --load-config fused/fused/semantic-splatfacto/<timestamp>/config.yml
+    ns-siren-finetune --load-config RUN/config.yml --iterations 3000 --views.random 48 --submaps 1
+
+For each submap of the fused run (as ns-siren-register recorded them in the run's siren_fused.json): plan views
+around it in its own frame, render RGB, alpha and depth from it alone, carry the poses into the fused frame
+with the registration's Sim(3), and write all views as one nerfstudio dataset whose masks let each view
+supervise only where its submap draws. Then continue the fused run's training on it with nerfstudio's Trainer
+(semantic-splatfacto, baked features carried through densification), into a new run:
+OUTPUT_DIR/EXPERIMENT/semantic-splatfacto/<timestamp>/ (config.yml, nerfstudio_models/, dataset/,
+siren_fused.json), which ns-viewer, ns-export and ns-siren-finetune itself open.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Optional
+
+import torch
+import tyro
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from siren_ns.finetune.dataset import SubmapViews, write_finetune_dataset
+from siren_ns.finetune.views import ViewPlanConfig, plan_submap_views
+from siren_ns.io import MapReadError, read_map
+from siren_ns.io.fused_record import FusedRecord, read_fused_record, write_fused_record
+from siren_ns.io.nerfstudio_run import newest_checkpoint, read_run_config
+
+METHOD_NAME = "semantic-splatfacto"
+
+
+class FinetuneError(SystemExit):
+    """A clear, one-line failure found before training: exit status 1, no input touched, no run written."""
+
+    def __init__(self, message: str):
+        super().__init__(f"ns-siren-finetune: {message}")
+
+
+@dataclass
+class FinetuneConfig:
+    """Continue training a fused map (a run written by ns-siren-register) on views rendered from its submaps."""
+
+    load_config: Path
+    """The fused run's config.yml (or its folder): ns-siren-register's run, or a run this command wrote."""
+    output_dir: Optional[Path] = None
+    """Receives the new run, at OUTPUT_DIR/EXPERIMENT/semantic-splatfacto/<timestamp>/.
+    Default: the output folder the fused run is in (its experiment folder's parent)."""
+    experiment: Optional[str] = None
+    """Experiment name of the new run; default: the fused run's, with '-finetuned' appended (once)."""
+    iterations: int = 2000
+    """Training iterations, counted from the fused run's last checkpoint."""
+    submaps: tuple[int, ...] = ()
+    """Submaps that give views, by index: 0 is the reference, then the others in registration order.
+    Default: all."""
+    views: ViewPlanConfig = field(default_factory=ViewPlanConfig)
+    """Views rendered from each submap (orbits, inside and random views; resolution; field of view)."""
+    mask_min_alpha: float = 0.5
+    """A pixel supervises the fused map only where its submap's accumulated opacity reaches this."""
+    min_coverage: float = 0.01
+    """Views whose mask covers less than this fraction of the image are left out."""
+    seed: int = 0
+    """Seed of the random views and of training."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Where rendering and training run; auto: CUDA when available."""
+    vis: Literal["tensorboard", "viewer", "viewer+tensorboard", "wandb", "viewer+wandb", "comet",
+                 "viewer+comet"] = "tensorboard"
+    """nerfstudio's visualiser during training (viewer: ns-viewer's web viewer while training)."""
+    steps_per_save: int = 2000
+    """Write a checkpoint every this many steps (and always at the end)."""
+
+
+@dataclass
+class FinetuneResult:
+    config: Path
+    """The new run's config.yml."""
+    dataset: Path
+    """The rendered dataset's transforms.json."""
+    views: dict
+    """Submap index -> views in the dataset."""
+    dropped: dict
+    """Submap index -> views left out (too little of the submap in them)."""
+    step: int
+    """Step of the new run's last checkpoint."""
+    seconds: dict
+    """Wall-clock seconds of rendering and of training."""
+
+
+def _fused_run(path: Path) -> tuple[Path, dict, FusedRecord, Path, int]:
+    """-> (config.yml, its plain data, the record, newest checkpoint, its step); FinetuneError otherwise."""
+    config = path / "config.yml" if path.is_dir() else path
+    try:
+        plain = read_run_config(config)
+        if plain["method_name"] != METHOD_NAME:
+            raise MapReadError(config, f"a {plain['method_name']} run, not a fused run of ns-siren-register "
+                                       f"({METHOD_NAME})")
+        record = read_fused_record(config)
+        ckpt, step = newest_checkpoint(config, plain)
+    except MapReadError as e:
+        raise FinetuneError(str(e)) from None
+    return config, plain, record, ckpt, step
+
+
+def _check_options(cfg: FinetuneConfig, record: FusedRecord) -> list[int]:
+    if cfg.iterations < 1:
+        raise FinetuneError(f"--iterations must be at least 1, got {cfg.iterations}")
+    if cfg.views.per_submap() < 1:
+        raise FinetuneError("no views to render: --views.orbit, --views.inside and --views.random are all 0")
+    if cfg.views.width < 8 or cfg.views.height < 8:
+        raise FinetuneError(f"--views.width/--views.height must be at least 8 pixels, got "
+                            f"{cfg.views.width}x{cfg.views.height}")
+    if not 0 < cfg.mask_min_alpha <= 1:
+        raise FinetuneError(f"--mask-min-alpha must be in (0, 1], got {cfg.mask_min_alpha}")
+    n = len(record.submaps)
+    chosen = list(dict.fromkeys(cfg.submaps)) or list(range(n))
+    bad = [k for k in chosen if not 0 <= k < n]
+    if bad:
+        raise FinetuneError(f"--submaps {' '.join(map(str, bad))}: the fused run has {n} submaps (0 to {n - 1})")
+    return chosen
+
+
+def _device(cfg: FinetuneConfig) -> str:
+    if cfg.device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise FinetuneError("--device cuda, but CUDA is not available here (use --device cpu)")
+    return cfg.device
+
+
+def _read_submaps(config: Path, record: FusedRecord, chosen: list[int], console: Console) -> dict:
+    maps = {}
+    for k in chosen:
+        sub = record.submaps[k]
+        if not sub.path.exists():
+            given = f", given to the registration as {sub.given_as}" if sub.given_as else ""
+            raise FinetuneError(f"{sub.path}: submap {k} of {config} is missing (moved or deleted since the "
+                                f"registration{given})")
+        try:
+            with console.status(f"reading submap {k}: {sub.path}"):
+                gmap = read_map(sub.path, drop_invalid=record.drop_invalid)
+        except MapReadError as e:
+            raise FinetuneError(f"{e} (submap {k} of {config})") from None
+        if sub.gaussians is not None and len(gmap) != sub.gaussians:
+            raise FinetuneError(f"{sub.path}: has {len(gmap):,} Gaussians, but the registration read "
+                                f"{sub.gaussians:,}: submap {k} changed since {config} was fused")
+        console.print(f"read submap {k}: {sub.path} ({len(gmap):,} Gaussians, scale into the fused frame "
+                      f"{sub.T_fused_submap.s:.4g})")
+        maps[k] = gmap
+    return maps
+
+
+def _new_run_dir(output_dir: Path, experiment: str) -> tuple[Path, str]:
+    base = datetime.datetime.now().strftime("%Y-%m-%d_%H%M%S")
+    timestamp, k = base, 1
+    while (output_dir / experiment / METHOD_NAME / timestamp).exists():
+        k += 1
+        timestamp = f"{base}-{k}"
+    return output_dir / experiment / METHOD_NAME / timestamp, timestamp
+
+
+def _remove_empty(folders: list[Path]) -> None:
+    """Remove the folders this run created, innermost first, where they are still empty."""
+    for d in folders:
+        try:
+            d.rmdir()
+        except OSError:
+            return
+
+
+def _has_checkpoint(run_dir: Path) -> bool:
+    return any((run_dir / "nerfstudio_models").glob("step-*.ckpt"))
+
+
+def run(cfg: FinetuneConfig, console: Optional[Console] = None) -> FinetuneResult:
+    """Renders the submaps' views and continues the fused run's training on them. Raises FinetuneError (a
+    SystemExit) for bad input, before anything is written."""
+    console = console or Console()
+    config, _, record, ckpt, step = _fused_run(Path(cfg.load_config))
+    chosen = _check_options(cfg, record)
+    device = _device(cfg)
+    from siren_ns.method.finetune import finetune_config, load_trainer_config, train  # nerfstudio: slow import
+
+    try:
+        base = load_trainer_config(config)
+    except ValueError as e:
+        raise FinetuneError(f"{config}: {e}") from None
+    maps = _read_submaps(config, record, chosen, console)
+    submaps = [SubmapViews(k, maps[k], record.submaps[k].T_fused_submap,
+                           plan_submap_views(maps[k], cfg.views, cfg.seed + k)) for k in chosen]
+
+    output_dir = (cfg.output_dir or config.resolve().parent.parent.parent.parent).resolve()
+    experiment = cfg.experiment or (base.experiment_name if str(base.experiment_name).endswith("-finetuned")
+                                    else f"{base.experiment_name}-finetuned")
+    run_dir, timestamp = _new_run_dir(output_dir, experiment)
+    staging = run_dir.with_name(f".{timestamp}.tmp-{os.getpid()}")
+    made = [d for d in (run_dir.parent, run_dir.parent.parent, output_dir) if not d.exists()]  # innermost first
+    t0 = time.perf_counter()
+    try:
+        total = sum(len(s.cameras) for s in submaps)
+        columns = (TextColumn("rendering views of {task.fields[n]} submap(s)"), BarColumn(), MofNCompleteColumn(),
+                   TimeElapsedColumn())
+        with Progress(*columns, console=console) as progress:
+            task = progress.add_task("render", total=total, n=len(submaps))
+            summary = write_finetune_dataset(submaps, staging / "dataset", cfg.mask_min_alpha, cfg.min_coverage,
+                                             device, lambda done, _: progress.update(task, completed=done))
+        if summary.n_views == 0:
+            raise FinetuneError(f"{config}: no view is usable: in each of the {total} views rendered from submaps "
+                                f"{', '.join(map(str, chosen))}, less than {cfg.min_coverage:.1%} of the pixels reach "
+                                f"alpha {cfg.mask_min_alpha} (--min-coverage, --mask-min-alpha, --views.*)")
+        for k in chosen:
+            line = f"submap {k}: {summary.written[k]} views"
+            if summary.dropped[k]:
+                line += f" ({summary.dropped[k]} left out: too little of the submap in them)"
+            console.print(line if summary.written[k] else f"[yellow]{line}: this submap supervises nothing")
+        run_dir.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(staging, run_dir)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        _remove_empty(made)
+        raise
+    t_render = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    try:
+        history = record.history + [{
+            "finetuned_from": str(config.resolve()), "checkpoint": str(ckpt), "step": step,
+            "iterations": cfg.iterations, "submaps": chosen, "views": summary.written, "dropped": summary.dropped,
+            "mask_min_alpha": cfg.mask_min_alpha, "seed": cfg.seed,
+        }]
+        write_fused_record(FusedRecord(record.submaps, record.reference, record.drop_invalid, record.transform_json,
+                                       history), run_dir)
+        tcfg = finetune_config(base, data=run_dir / "dataset", checkpoint=ckpt,
+                               output_dir=output_dir, experiment=experiment, timestamp=timestamp,
+                               iterations=cfg.iterations, device=device, vis=cfg.vis, seed=cfg.seed,
+                               steps_per_save=cfg.steps_per_save)
+        console.print(f"training {config.parent.name} further for {cfg.iterations} iterations on "
+                      f"{summary.n_views} views (from step {step}, on {device})")
+        trainer = train(tcfg)
+    except BaseException:
+        if not _has_checkpoint(run_dir):  # nothing worth keeping (or resuming)
+            shutil.rmtree(run_dir, ignore_errors=True)
+            _remove_empty(made)
+        raise
+    t_train = time.perf_counter() - t0
+    new_config = run_dir / "config.yml"
+    console.print(f"wrote the finetuned run {new_config} (step {trainer.step})\n  ns-viewer --load-config {new_config}")
+    return FinetuneResult(new_config, run_dir / "dataset" / summary.transforms.name, summary.written,
+                          summary.dropped, trainer.step, {"render": t_render, "train": t_train})
+
+
+def entrypoint() -> None:
+    run(tyro.cli(FinetuneConfig))
+
+
+if __name__ == "__main__":
+    entrypoint()
