@@ -67,7 +67,7 @@ class RegisterConfig:
     seed: int = 0
     """Seed of every random choice."""
     device: str = "cpu"
-    """Device for rendering and encoding views when features must be lifted (cpu, cuda)."""
+    """Device for rendering and encoding views: lifting features and the fine stage's renders (cpu, cuda)."""
     force: bool = False
     """Fuse and write even when the result is not trusted (support or depth agreement below the thresholds)."""
     drop_invalid: bool = False
@@ -214,7 +214,7 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
         with console.status(f"{path.name} → {paths[0].name}") as st:
             try:
                 res = register_pair(source, target, coarse, lambda stage: st.update(f"{path.name} → {paths[0].name}: {stage}"),
-                                    relevancy, cfg.fine_stage if cfg.fine else None)
+                                    relevancy, replace(cfg.fine_stage, device=cfg.device) if cfg.fine else None)
             except RegistrationError as e:
                 raise RegisterError(f"{path} → {paths[0]}: {e}; nothing was written") from None
         for name, r in res.routes.items():

@@ -105,6 +105,8 @@ class FineConfig:
     """...and moves the overlap's centre by less than this fraction of the target's extent."""
     seed: int = 0
     """Seed of RANSAC's sampling."""
+    device: str = "cpu"
+    """Where the renders run (cpu, cuda: gsplat); the rest of the stage runs on the CPU."""
 
 
 @dataclass
@@ -487,15 +489,18 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
                             & ((T_coarse.apply(src_points) - centre) @ R <= hi).all(-1)]
     geometric_cost = lambda T: alignment_cost(tree, src_points, T, cfg.geometric_distance * ext)  # noqa: E731
 
-    def render_source(T: Sim3):
-        moved = opaque(crop_to_box(source.transformed(T), centre, R, lo, hi))
+    def render(gmap: GaussianMap) -> _Renders:
+        """Renders on `cfg.device`, brought back to the CPU (flow, keypoints and solvers run there)."""
         with torch.no_grad():
-            return render_map(moved, cams)
+            out = render_map(gmap.to(cfg.device), cams.to(cfg.device))
+        return _Renders(out.rgb.cpu(), out.depth.cpu(), out.alpha.cpu())
+
+    def render_source(T: Sim3) -> _Renders:
+        return render(opaque(crop_to_box(source.transformed(T), centre, R, lo, hi)))
 
     progress(f"fine stage: rendering both maps at {len(cams)} poses")
     t = time.perf_counter()
-    with torch.no_grad():
-        t_render = render_map(tgt, cams)
+    t_render = render(tgt)
     s_render = render_source(T_coarse)
     seconds["render"] = time.perf_counter() - t
 
