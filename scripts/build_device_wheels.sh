@@ -23,7 +23,7 @@ LIMIT_MB=${LIMIT_MB:-55}  # the whole travelling tree, carried paths included, m
 PKGS=(
   gsplat==1.4.0 nerfstudio==1.1.5
   # nerfstudio's run-time imports (trainer, viewer, method configs, data parsers)
-  nerfacc==0.5.2 viser==0.2.7 msgspec==0.23.0 websockets==17.4 tyro==1.0.17 docstring_parser==0.18.0
+  nerfacc==0.5.2 viser==0.2.7 msgspec==0.23.0 websockets==17.4 tyro==1.0.17 typeguard==4.7.0 docstring_parser==0.18.0
   appdirs==1.4.4 pyquaternion==0.9.9 splines==0.3.0 rawpy==0.28.0 pytorch-msssim==1.0.0
   pathos==0.3.5 multiprocess==0.70.19 ppft==1.7.8 dill==0.4.1 PySocks==1.7.1 defusedxml==0.7.1
   # torchmetrics' image metrics
