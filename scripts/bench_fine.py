@@ -16,7 +16,6 @@ ground truth is in the runs' data frames, moved into the model frames here).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import platform

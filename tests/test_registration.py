@@ -324,3 +324,9 @@ def test_support_on_one_plane_is_not_trusted():
     stats = {}
     ok, why = _depth_verdict(pair.source, pair.target, T, ext, flat, CoarseConfig(), stats)
     assert not ok and "one plane" in why and stats["inlier_thickness"] < 1e-3
+    # A slab 3 % of the extent thick, as the support of a plain hard pair turned 180° about its floor's normal
+    slab = flat + (torch.rand(len(flat), 1, generator=torch.Generator().manual_seed(0), dtype=torch.float64) - 0.5) \
+        * 0.03 * ext * n
+    stats = {}
+    ok, why = _depth_verdict(pair.source, pair.target, T, ext, slab, CoarseConfig(), stats)
+    assert not ok and "one plane" in why and 0.02 < stats["inlier_thickness"] < 0.04
