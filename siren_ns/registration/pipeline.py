@@ -248,18 +248,19 @@ def _depth_verdict(source, target, T, ext_t, inlier_points, cfg: CoarseConfig, s
                   f"depth")
 
 
-def _recheck(pairs: _Correspondences, source, target, T: Sim3, cfg: CoarseConfig, progress) -> tuple[bool, str, dict]:
-    """The trust decision on a transform from elsewhere (the fine stage), with a route's correspondences.
-    -> (trusted, reason, support figures)"""
+def _verdict(pairs: _Correspondences, source, target, T: Sim3, cfg: CoarseConfig, stats: dict,
+             progress: Callable[[], None]) -> tuple[bool, str, Tensor]:
+    """The trust decision on T with a route's correspondences: support, then depth agreement; the figures go
+    into `stats`. progress() is called before the depth renders. -> (trusted, reason, inlier mask [E])"""
     ext_t = target.robust_extent()
     inl, cov, cov_frac = support(T, pairs.p, pairs.q, cfg.ransac.inlier_threshold * ext_t,
                                  cfg.ransac.coverage_voxel * ext_t)
-    stats = {"inlier_fraction": float(inl.float().mean()), "coverage_voxels": cov, "coverage_fraction": cov_frac}
+    stats.update(inlier_fraction=float(inl.float().mean()), coverage_voxels=cov, coverage_fraction=cov_frac)
     trusted, reason = _support_verdict(stats, cfg)
     if cfg.verify.enabled and trusted:
-        progress("rendering both maps to check depth agreement of the refined transform")
+        progress()
         trusted, reason = _depth_verdict(source, target, T, ext_t, pairs.q[inl], cfg, stats)
-    return trusted, reason, stats
+    return trusted, reason, inl
 
 
 def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, progress) -> RouteResult:
@@ -283,14 +284,9 @@ def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, prog
             T = pr.T_target_source
         stats.update(polish_accepted=pr.accepted, cost_before_polish=pr.score_before,
                      cost_after_polish=pr.score_after)
-    inl, cov, cov_frac = support(T, pairs.p, pairs.q, cfg.ransac.inlier_threshold * ext_t,
-                                 cfg.ransac.coverage_voxel * ext_t)
+    trusted, reason, inl = _verdict(pairs, source, target, T, cfg, stats,
+                                    lambda: progress(f"{name} route: rendering both maps to check depth agreement"))
     counts["inlier_pairs"] = int(inl.sum())
-    stats.update(inlier_fraction=float(inl.float().mean()), coverage_voxels=cov, coverage_fraction=cov_frac)
-    trusted, reason = _support_verdict(stats, cfg)
-    if cfg.verify.enabled and trusted:
-        progress(f"{name} route: rendering both maps to check depth agreement")
-        trusted, reason = _depth_verdict(source, target, T, ext_t, pairs.q[inl], cfg, stats)
     return RouteResult(name, T, trusted, reason, counts, stats, time.perf_counter() - t0)
 
 
@@ -394,8 +390,9 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
         if fr.refined:
             T = fr.T_target_source
             pairs = sets[best.route] if best.route != "union" else _union(sets["semantic"], sets["geometric"])
-            trusted, reason, refined_support = _recheck(pairs, source, target, T, cfg, progress)
-            support = dict(support, **refined_support)
+            support = dict(support)
+            trusted, reason, _ = _verdict(pairs, source, target, T, cfg, support, lambda: progress(
+                "rendering both maps to check depth agreement of the refined transform"))
         if trusted and not fr.confirmed:
             trusted, reason = False, f"the fine stage cannot confirm it: {fr.reason}"
         seconds["fine"] = time.perf_counter() - t1
