@@ -72,8 +72,12 @@ class LiftConfig:
     min_weight: float = 1e-3
     """A Gaussian counts as seen when its blending weights over all views sum to at least this (in pixels);
     the others take their nearest seen neighbour's feature."""
-    time_budget: float = 120.0
-    """Stop rendering further views after this many seconds (the views are ordered to cover the map early)."""
+    time_budget: float = 900.0
+    """Stop rendering further views after this many seconds (the views are ordered to cover the map early). A
+    safety cap for very large maps on a CPU, not a speed setting: a budget that cuts views makes the features,
+    and so the trust decision, depend on the machine's load (with 120 s, one hard-suite pair lifted twice under
+    different loads came out at 28 % and 32 % coverage). 20 views of a 20k-Gaussian map take 45–125 s on 2
+    cores."""
 
 
 def weighted_feature_sums(
