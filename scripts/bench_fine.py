@@ -40,9 +40,7 @@ of the target's extent)."""
 
 
 def _errors(T, T_true, source, target) -> dict:
-    return {"RE_deg": metrics.rotation_error_deg(T.R, T_true.R),
-            "TE_pct": metrics.translation_error_pct(T, T_true, source.means.double(), target.robust_extent()),
-            "SE_pct": metrics.scale_error_pct(T, T_true)}
+    return metrics.registration_errors(T, T_true, source.means.double(), target.robust_extent())
 
 
 def _pairs(args) -> list[tuple[str, object, object, Sim3]]:
@@ -54,12 +52,11 @@ def _pairs(args) -> list[tuple[str, object, object, Sim3]]:
     for folder in args.fox:
         from siren_ns.bench.fox_pairs import read_pair
         from siren_ns.io import read_map
-        from siren_ns.registration.frames import model_from_data
+        from siren_ns.registration.frames import in_model_frames
 
         pair = read_pair(folder)
         s, t = read_map(pair.source_config), read_map(pair.target_config)
-        M_s, M_t = (model_from_data(m.extra["dataparser_transforms"]) for m in (s, t))
-        out.append((f"fox-{Path(folder).name}", s, t, M_t @ pair.T_target_source @ M_s.inverse()))
+        out.append((f"fox-{Path(folder).name}", s, t, in_model_frames(pair.T_target_source, s.extra, t.extra)))
     return out
 
 

@@ -35,7 +35,7 @@ from siren_ns.geometry import metrics  # noqa: E402
 from siren_ns.geometry.sh_rotation import sh_to_rgb  # noqa: E402
 from siren_ns.io import read_map  # noqa: E402
 from siren_ns.io.atomic import write_text_atomic  # noqa: E402
-from siren_ns.registration.frames import model_from_data  # noqa: E402
+from siren_ns.registration.frames import in_model_frames  # noqa: E402
 from siren_ns.registration.lift import LiftConfig, lift_features  # noqa: E402
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair  # noqa: E402
 
@@ -52,17 +52,13 @@ dropped and lifted (what `ns-siren-register` does when any map of a run has none
 
 
 def _errors(T, T_true, source, target) -> dict:
-    ext = target.robust_extent()
-    return {"RE_deg": metrics.rotation_error_deg(T.R, T_true.R),
-            "TE_pct": metrics.translation_error_pct(T, T_true, source.means.double(), ext),
-            "SE_pct": metrics.scale_error_pct(T, T_true)}
+    return metrics.registration_errors(T, T_true, source.means.double(), target.robust_extent())
 
 
 def run_pair(path: Path, methods: tuple[str, ...] = (), open3d: bool = True) -> list[dict]:
     pair = read_pair(path)
     source, target = read_map(pair.source_config), read_map(pair.target_config)
-    M_s, M_t = (model_from_data(m.extra["dataparser_transforms"]) for m in (source, target))
-    T_true = M_t @ pair.T_target_source @ M_s.inverse()
+    T_true = in_model_frames(pair.T_target_source, source.extra, target.extra)
     rows = []
     for name, cfg in OURS.items():
         src, extra = source, {}

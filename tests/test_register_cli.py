@@ -227,3 +227,15 @@ def test_drop_invalid_drops_nan_gaussians(maps, tmp_path):
         run(_cfg(tmp_path / "out", source=tmp_path / "nan.ply", target=root / "a.ply", fine=False))
     doc = run(_semantic_cfg(tmp_path / "out", source=tmp_path / "nan.ply", target=root / "a.ply", drop_invalid=True))
     assert doc["pairs"][0]["trusted"] and doc["fused"]["gaussians"] == len(pair.target) + len(pair.source) - 5
+
+
+def test_in_model_frames_undoes_in_data_frames():
+    from siren_ns.registration.frames import in_model_frames
+
+    g = torch.Generator().manual_seed(4)
+    extras = [{"dataparser_transforms": {"transform": torch.cat((Sim3.random(g).R, torch.randn(3, 1, generator=g,
+               dtype=torch.float64)), 1).tolist(), "scale": 0.3}} for _ in range(2)]
+    T = Sim3.random(g)
+    back = in_model_frames(in_data_frames(T, extras[0], extras[1]), extras[0], extras[1])
+    assert torch.allclose(back.matrix(), T.matrix(), atol=1e-9)
+    assert in_model_frames(T, {}, extras[1]) is None

@@ -302,7 +302,7 @@ def read_pair(path: Path) -> FoxPair:
 def score(T_est: Sim3, pair: FoxPair) -> dict:
     """RE (°), TE (% of the target's robust extent, over the source map's Gaussians), SE (%) of an estimate
     of T_target_source between the runs' data frames."""
-    from siren_ns.geometry.metrics import rotation_error_deg, scale_error_pct, translation_error_pct
+    from siren_ns.geometry.metrics import registration_errors
     from siren_ns.io import read_map
     from siren_ns.registration.frames import model_from_data
 
@@ -312,9 +312,7 @@ def score(T_est: Sim3, pair: FoxPair) -> dict:
     to_data_tgt = model_from_data(tgt.extra["dataparser_transforms"]).inverse()
     x_src = to_data_src.apply(src.means.double())
     lo, hi = tgt.transformed(to_data_tgt).robust_box()
-    T = pair.T_target_source
-    return {"RE_deg": rotation_error_deg(T_est.R, T.R), "SE_pct": scale_error_pct(T_est, T),
-            "TE_pct": translation_error_pct(T_est, T, x_src, (hi - lo).norm().item())}
+    return registration_errors(T_est, pair.T_target_source, x_src, (hi - lo).norm().item())
 
 
 # --- registering a pair with ns-siren-register --------------------------------------------------------

@@ -154,21 +154,18 @@ def _read_ground_truth(path: Path) -> tuple[str, Sim3]:
 def _stage_errors(ground_truth: tuple[str, Sim3], res, source: GaussianMap, target: GaussianMap) -> dict:
     """RE/TE/SE of the coarse and the final transform against the ground truth (in the model frames, where a
     data-frame truth is moved by both runs' dataparser transforms; the errors are the same in either)."""
-    from siren_ns.geometry import metrics
-    from siren_ns.registration.frames import model_from_data
+    from siren_ns.geometry.metrics import registration_errors
+    from siren_ns.registration.frames import in_model_frames
 
     frame, T_true = ground_truth
     if frame == "data":
-        if "dataparser_transforms" not in source.extra or "dataparser_transforms" not in target.extra:
+        T_true = in_model_frames(T_true, source.extra, target.extra)
+        if T_true is None:
             return {"error": "the ground truth is in data frames, but a map is not a run with a dataparser transform"}
-        M_s, M_t = (model_from_data(m.extra["dataparser_transforms"]) for m in (source, target))
-        T_true = M_t @ T_true @ M_s.inverse()
     stages = {"coarse": Sim3.from_dict(res.fine["T_target_source_coarse"])} if res.fine else {}
     stages["final"] = res.T_target_source
     pts, ext = source.means.double(), target.robust_extent()
-    return {name: {"RE_deg": metrics.rotation_error_deg(T.R, T_true.R),
-                   "TE_pct": metrics.translation_error_pct(T, T_true, pts, ext),
-                   "SE_pct": metrics.scale_error_pct(T, T_true)} for name, T in stages.items()}
+    return {name: registration_errors(T, T_true, pts, ext) for name, T in stages.items()}
 
 
 def _relevancy_fn(encoder_name: str, queries: tuple[str, ...]):

@@ -32,6 +32,13 @@ def scale_error_pct(T_est: Sim3, T_true: Sim3) -> float:
     return 100.0 * abs(T_est.s / T_true.s - 1.0)
 
 
+def registration_errors(T_est: Sim3, T_true: Sim3, source_points: Tensor, target_extent: float) -> dict:
+    """{"RE_deg", "TE_pct", "SE_pct"} of an estimate against the truth (source_points: [N, 3] for TE)."""
+    return {"RE_deg": rotation_error_deg(T_est.R, T_true.R),
+            "TE_pct": translation_error_pct(T_est, T_true, source_points, target_extent),
+            "SE_pct": scale_error_pct(T_est, T_true)}
+
+
 def raw_translation_error(T_est: Sim3, T_true: Sim3) -> float:
     """‖t̂ − t‖: depends on where the source origin lies; reported only beside TE."""
     return (T_est.t - T_true.t).norm().item()

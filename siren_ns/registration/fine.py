@@ -33,7 +33,7 @@ from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration.local_features import LocalFeatureConfig, extract, flow_matches, mutual_ratio_matches
 from siren_ns.registration.polish import PolishConfig, polish_icp
 from siren_ns.registration.ransac import RansacConfig, ransac_sim3
-from siren_ns.registration.verify import crop_to_box, overlap_views
+from siren_ns.registration.verify import crop_to_box, in_box, overlap_views
 from siren_ns.render import PinholeCameras, render_map
 
 
@@ -485,8 +485,7 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
 
     tree = cKDTree(tgt.means.double().numpy())
     src_points = source.means[source.opacities >= cfg.min_opacity].double()
-    src_points = src_points[((T_coarse.apply(src_points) - centre) @ R >= lo).all(-1)
-                            & ((T_coarse.apply(src_points) - centre) @ R <= hi).all(-1)]
+    src_points = src_points[in_box(T_coarse.apply(src_points), centre, R, lo, hi)]
     geometric_cost = lambda T: alignment_cost(tree, src_points, T, cfg.geometric_distance * ext)  # noqa: E731
 
     def render(gmap: GaussianMap) -> _Renders:

@@ -14,6 +14,16 @@ def model_from_data(dataparser_transforms: dict) -> Sim3:
     return Sim3(s, M[:3, :3], s * M[:3, 3])
 
 
+def in_model_frames(T_target_source_data: Sim3, source_extra: dict, target_extra: dict) -> Sim3 | None:
+    """The inverse of `in_data_frames`: a T_target_source between the runs' data frames, between their model
+    frames; None when either map is not a run with a dataparser transform."""
+    if "dataparser_transforms" not in source_extra or "dataparser_transforms" not in target_extra:
+        return None
+    T_ms = model_from_data(source_extra["dataparser_transforms"])
+    T_mt = model_from_data(target_extra["dataparser_transforms"])
+    return T_mt @ T_target_source_data @ T_ms.inverse()
+
+
 def in_data_frames(T_target_source: Sim3, source_extra: dict, target_extra: dict) -> Sim3 | None:
     """T_target_source between the two robots' original data frames, or None when either map is not a run
     with a dataparser transform."""

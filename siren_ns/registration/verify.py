@@ -81,9 +81,14 @@ class DepthAgreement:
     views: int
 
 
+def in_box(points: Tensor, centre: Tensor, R: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
+    """[P] bool: which points [P, 3] lie in the box [lo, hi] of the frame with origin `centre` and axes R."""
+    local = (points.double() - centre) @ R
+    return ((local >= lo) & (local <= hi)).all(-1)
+
+
 def crop_to_box(gmap: GaussianMap, centre: Tensor, R: Tensor, lo: Tensor, hi: Tensor) -> GaussianMap:
-    local = (gmap.means.double() - centre) @ R
-    return gmap.select(((local >= lo) & (local <= hi)).all(-1))
+    return gmap.select(in_box(gmap.means, centre, R, lo, hi))
 
 
 def _dominant_plane(points: Tensor, tolerance: float, min_fraction: float) -> Tensor | None:
