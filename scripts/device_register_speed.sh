@@ -3,8 +3,8 @@
 # fine stage's renders and lifting on CUDA, in one call. Run from the repository root with .whl/ carried
 # (scripts/build_device_wheels.sh builds it):
 #   bash scripts/device_register_speed.sh
-# The machine's image may lack open3d (the geometric route's FPFH, the depth check's plane): then the demo
-# runs the semantic route alone, with the plane check off, and says so. Results: $OUT/log.txt, $OUT/transform.json.
+# The machine's image may lack open3d (the geometric route's FPFH): then the demo runs the semantic route
+# alone, and says so. Results: $OUT/log.txt, $OUT/transform.json.
 set -o pipefail
 T0=$(date +%s)
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -23,8 +23,8 @@ for m in open3d pycolmap cv2 scipy; do
   python3 -c "import $m" 2>/dev/null && echo "have $m" || { echo "missing $m"; missing="$missing $m"; }
 done
 if [[ $missing == *open3d* ]]; then
-  echo "no open3d: semantic route only, dominant-plane check off"
-  extra=(--register.coarse.route semantic --register.coarse.verify.no-skip-dominant-plane)
+  echo "no open3d: semantic route only"
+  extra=(--register.coarse.route semantic)
 fi
 for dev in cuda; do
   echo "== demo, --register.device $dev, at $(( $(date +%s) - T0 )) s"

@@ -53,6 +53,10 @@ def main(args: MakeFoxPairs) -> None:
           f"{pair.info['target']['gaussians']} Gaussians)")
     print(f"  source {pair.source_config}  ({pair.info['source']['train_seconds']} s, "
           f"{pair.info['source']['gaussians']} Gaussians)")
+    if pair.info.get("reference"):
+        r = pair.info["reference"]
+        print(f"  reference {r['config']}  ({r['train_seconds']} s, {r['gaussians']} Gaussians, "
+              f"{len(pair.info['heldout_frames'])} photos held out)")
     if not args.register:
         return
     results = {}

@@ -330,3 +330,40 @@ def test_support_on_one_plane_is_not_trusted():
     stats = {}
     ok, why = _depth_verdict(pair.source, pair.target, T, ext, slab, CoarseConfig(), stats)
     assert not ok and "one plane" in why and 0.02 < stats["inlier_thickness"] < 0.04
+
+
+def _plane_inliers_reference(points, tolerance, hypotheses, seed):
+    """Slow reference of dominant_plane's RANSAC step: loops over the same seeded triples, largest inlier count."""
+    g = torch.Generator().manual_seed(seed)
+    idx = torch.randint(len(points), (hypotheses, 3), generator=g)
+    best = -1
+    for a, b, c in idx.tolist():
+        n = torch.linalg.cross(points[b] - points[a], points[c] - points[a])
+        if n.norm() < 1e-9:
+            continue
+        n = n / n.norm()
+        best = max(best, int(((points - points[a]) @ n).abs().lt(tolerance).sum()))
+    return best
+
+
+def test_dominant_plane_finds_a_floor_among_clutter_and_none_in_a_blob():
+    from siren_ns.registration.verify import dominant_plane
+
+    g = torch.Generator().manual_seed(3)
+    n_true = torch.tensor([0.2, -0.3, 0.93], dtype=torch.float64)
+    n_true /= n_true.norm()
+    basis = torch.linalg.svd(n_true[None]).Vh[1:]  # two directions in the plane
+    on = (torch.rand(600, 2, generator=g, dtype=torch.float64) * 4 - 2) @ basis + 0.7 * n_true
+    on += 0.002 * torch.randn(600, 3, generator=g, dtype=torch.float64)
+    clutter = torch.randn(400, 3, generator=g, dtype=torch.float64)
+    points = torch.cat((on, clutter))
+    plane = dominant_plane(points, tolerance=0.01, min_fraction=0.4)
+    assert plane is not None
+    sign = torch.sign(plane[:3] @ n_true)
+    assert torch.allclose(sign * plane[:3], n_true, atol=5e-3)
+    assert abs(sign * plane[3] + 0.7) < 5e-3
+    inliers = int(((points @ plane[:3] + plane[3]).abs() < 0.01).sum())
+    reference = _plane_inliers_reference(points, 0.01, 200, 0)
+    assert inliers >= 0.98 * reference  # the refit may gain or lose a few points at the band's edge
+    assert dominant_plane(clutter, tolerance=0.01, min_fraction=0.4) is None
+    assert dominant_plane(points[:50], tolerance=0.01, min_fraction=0.1) is None  # too few to tell

@@ -85,6 +85,12 @@ class FoxPairConfig:
     """Also write the second map as a plain 3DGS .ply without its feature columns (features then get lifted)."""
     sh_degree: int = 3
     """SH degree of the runs."""
+    holdout_every: int = 0
+    """Hold every k-th photo (index % k == k // 2) out of every run, to measure maps at real photos none was
+    trained on; 0: none held out."""
+    reference_run: bool = False
+    """Also train a run on all photos but the held-out ones, unmoved: what one robot mapping everything gets,
+    the reference a fused map is measured against."""
 
 
 @dataclass
@@ -122,6 +128,13 @@ def split_frames(n: int, shared: int) -> tuple[list[int], list[int]]:
         raise FoxPairError(f"shared_frames must be in [0, {n - 4}] for a {n}-frame capture, got {shared}")
     lo = (n - shared) // 2
     return list(range(0, lo + shared)), list(range(lo, n))
+
+
+def heldout_frames(n: int, every: int) -> set[int]:
+    """Indices i of an n-frame sequence with i % every == every // 2 (none for every = 0)."""
+    if every < 0 or every == 1:
+        raise FoxPairError(f"holdout_every must be 0 (none) or at least 2, got {every}")
+    return set(range(every // 2, n, every)) if every else set()
 
 
 def random_sim3(seed: int, scale: float, translation: float) -> Sim3:
@@ -254,6 +267,8 @@ def build_pair(cfg: FoxPairConfig) -> FoxPair:
     meta = read_capture(capture)
     n = len(meta["frames"])
     first, second = split_frames(n, cfg.shared_frames)
+    heldout = heldout_frames(n, cfg.holdout_every)
+    first, second = [i for i in first if i not in heldout], [i for i in second if i not in heldout]
     T_moved_capture = random_sim3(cfg.seed, cfg.scale, cfg.translation)
     root = Path(cfg.out) / (cfg.name or ("split" if cfg.shared_frames == 0 else f"shared{cfg.shared_frames}"))
     folders = tuple(dict.fromkeys((image_folder(cfg.downscale), cfg.triangulation_images)))
@@ -262,6 +277,13 @@ def build_pair(cfg: FoxPairConfig) -> FoxPair:
     target, info_a = train_part(cfg, data_a, root / "runs", "fox_target")
     source, info_b = train_part(cfg, data_b, root / "runs", "fox_source")
     ply = write_plain_ply(source, root / "source_plain.ply") if cfg.plain_ply else None
+    reference = None
+    if cfg.reference_run:
+        kept = [i for i in range(n) if i not in heldout]
+        data_r = write_part(capture, meta, kept, None, root / "data_reference", folders).parent
+        reference_config, info_r = train_part(cfg, data_r, root / "runs", "fox_reference")
+        reference = {"config": str(reference_config.resolve()), "data": str(data_r.resolve()),
+                     "frames": [Path(meta["frames"][i]["file_path"]).name for i in kept], **info_r}
     T_gt = T_moved_capture.inverse()
     names = [Path(f["file_path"]).name for f in meta["frames"]]
     info = {
@@ -270,6 +292,8 @@ def build_pair(cfg: FoxPairConfig) -> FoxPair:
         "source": {"config": str(source.resolve()), "data": str(data_b.resolve()), "frames": [names[i] for i in second],
                    "plain_ply": None if ply is None else str(ply.resolve()), **info_b},
         "shared_frames": cfg.shared_frames,
+        "heldout_frames": [names[i] for i in sorted(heldout)],
+        "reference": reference,
         "T_target_source_data_frames": T_gt.to_dict(),
         "T_source_capture": T_moved_capture.to_dict(),
         "note": "T_target_source_data_frames maps the source run's data frame (moved poses) into the target's "
@@ -347,8 +371,8 @@ def register(pair: FoxPair, output_dir: Path, source: str = "run", extra_args: t
     src = pair.source_config if source == "run" else pair.source_plain_ply
     if src is None:
         raise FoxPairError(f"{pair.root}: the pair has no plain .ply (build it with plain_ply on)")
-    exe = Path(sys.executable).parent / "ns-siren-register"
-    cmd = [str(exe), "--source", str(src), "--target", str(pair.target_config), "--output-dir", str(output_dir),
+    # the module rather than the console script: a machine with the package only on PYTHONPATH has no script
+    cmd = [sys.executable, "-m", "siren_ns.cli.register", "--source", str(src), "--target", str(pair.target_config), "--output-dir", str(output_dir),
            *extra_args]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)

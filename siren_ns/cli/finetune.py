@@ -74,6 +74,8 @@ class FinetuneConfig:
     """nerfstudio's visualiser during training (viewer: ns-viewer's web viewer while training)."""
     steps_per_save: int = 2000
     """Write a checkpoint every this many steps (and always at the end)."""
+    save_only_latest_checkpoint: bool = True
+    """Keep only the newest checkpoint (nerfstudio's default); off: keep one every --steps-per-save."""
 
 
 @dataclass
@@ -238,7 +240,8 @@ def run(cfg: FinetuneConfig, console: Optional[Console] = None) -> FinetuneResul
         tcfg = finetune_config(base, data=run_dir / "dataset", checkpoint=ckpt,
                                output_dir=output_dir, experiment=experiment, timestamp=timestamp,
                                iterations=cfg.iterations, device=device, vis=cfg.vis, seed=cfg.seed,
-                               steps_per_save=cfg.steps_per_save)
+                               steps_per_save=cfg.steps_per_save,
+                               save_only_latest_checkpoint=cfg.save_only_latest_checkpoint)
         console.print(f"training {config.parent.name} further for {cfg.iterations} iterations on "
                       f"{summary.n_views} views (from step {step}, on {device})")
         trainer = train(tcfg)

@@ -152,8 +152,8 @@ def _load_checkpoint(path: Path) -> dict:
     return ckpt
 
 
-def newest_checkpoint(config_path, cfg: dict) -> tuple[Path, int]:
-    """(path, step) of the highest-numbered step-*.ckpt in the run's model dir, resolved beside config.yml."""
+def run_checkpoints(config_path, cfg: dict) -> list[tuple[int, Path]]:
+    """[(step, path)] of the run's step-*.ckpt files, by step (its model dir resolved beside config.yml)."""
     config_path = Path(config_path)
     rel = cfg.get("relative_model_dir") or DEFAULT_MODEL_DIR
     ckpt_dir = config_path.parent / str(rel)
@@ -163,7 +163,12 @@ def newest_checkpoint(config_path, cfg: dict) -> tuple[Path, int]:
              if (m := _STEP_RE.fullmatch(p.name)) and p.is_file()]
     if not steps:
         raise MapReadError(config_path, f"no step-*.ckpt checkpoint in {ckpt_dir}")
-    step, _, path = max(steps)
+    return [(step, path) for step, _, path in sorted(steps)]
+
+
+def newest_checkpoint(config_path, cfg: dict) -> tuple[Path, int]:
+    """(path, step) of the highest-numbered step-*.ckpt in the run's model dir."""
+    step, path = run_checkpoints(config_path, cfg)[-1]
     return path, step
 
 
@@ -225,8 +230,9 @@ def _encoder_name(cfg: dict):
     return None
 
 
-def read_nerfstudio_run(config_path, drop_invalid: bool = False) -> GaussianMap:
-    """Read a splatfacto (or semantic-splatfacto) run's newest checkpoint into a GaussianMap (CPU).
+def read_nerfstudio_run(config_path, drop_invalid: bool = False, step: int | None = None) -> GaussianMap:
+    """Read a splatfacto (or semantic-splatfacto) run's newest checkpoint (or the one of `step`) into a
+    GaussianMap (CPU).
 
     `config_path` is the run's config.yml (or the folder holding it). Non-finite Gaussians are an
     error naming their count, unless `drop_invalid` drops them.
@@ -236,7 +242,13 @@ def read_nerfstudio_run(config_path, drop_invalid: bool = False) -> GaussianMap:
         config_path = config_path / "config.yml"
     cfg = read_run_config(config_path)
     model_cfg = _model_config(cfg)
-    ckpt_path, file_step = newest_checkpoint(config_path, cfg)
+    if step is None:
+        ckpt_path, file_step = newest_checkpoint(config_path, cfg)
+    else:
+        found = dict(run_checkpoints(config_path, cfg))
+        if step not in found:
+            raise MapReadError(config_path, f"no checkpoint of step {step} (steps: {sorted(found)})")
+        ckpt_path, file_step = found[step], step
     register_safe_globals()
     ckpt = _load_checkpoint(ckpt_path)
     t = _pipeline_tensors(ckpt_path, ckpt["pipeline"])

@@ -37,7 +37,7 @@ def load_trainer_config(config_path: Path):
 
 def finetune_config(base, *, data: Path, checkpoint: Path, output_dir: Path, experiment: str,
                     timestamp: str, iterations: int, device: str, vis: str = "tensorboard", seed: int = 0,
-                    steps_per_save: int = 2000):
+                    steps_per_save: int = 2000, save_only_latest_checkpoint: bool = True):
     """A copy of `base` (a TrainerConfig) that continues its run from `checkpoint` (a step-*.ckpt) for
     `iterations` steps on the dataset at `data`, into OUTPUT_DIR/EXPERIMENT/semantic-splatfacto/TIMESTAMP/.
     The checkpoint is named by `load_checkpoint`, not `load_dir`/`load_step`: eval_setup (ns-viewer, ns-export)
@@ -70,6 +70,7 @@ def finetune_config(base, *, data: Path, checkpoint: Path, output_dir: Path, exp
     cfg.load_dir, cfg.load_step, cfg.load_checkpoint, cfg.load_config = None, None, Path(checkpoint), None
     cfg.max_num_iterations = int(iterations)
     cfg.steps_per_save = int(steps_per_save)
+    cfg.save_only_latest_checkpoint = bool(save_only_latest_checkpoint)
     cfg.output_dir, cfg.experiment_name, cfg.timestamp = Path(output_dir), experiment, timestamp
     cfg.machine.device_type = device
     cfg.machine.num_devices, cfg.machine.num_machines = 1, 1

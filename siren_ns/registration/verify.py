@@ -91,18 +91,29 @@ def crop_to_box(gmap: GaussianMap, centre: Tensor, R: Tensor, lo: Tensor, hi: Te
     return gmap.select(in_box(gmap.means, centre, R, lo, hi))
 
 
-def _dominant_plane(points: Tensor, tolerance: float, min_fraction: float) -> Tensor | None:
-    """(n [3], d) of the plane n·x = d holding at least `min_fraction` of `points` [P, 3], or None."""
-    import open3d as o3d
-
+def dominant_plane(points: Tensor, tolerance: float, min_fraction: float, hypotheses: int = 200,
+                   seed: int = 0) -> Tensor | None:
+    """(a, b, c, d) [4] of the plane n·x + d = 0 (unit n) that the most of `points` [P, 3] lie within
+    `tolerance` of, refitted to those points by least squares, when they are at least `min_fraction` of all;
+    else None. RANSAC over `hypotheses` seeded point triples, on the points' device."""
     if len(points) < 100:
         return None
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.double().cpu().numpy()))
-    o3d.utility.random.seed(0)
-    plane, inliers = pcd.segment_plane(tolerance, 3, 200)
-    if len(inliers) < min_fraction * len(points):
+    x = points.double()
+    g = torch.Generator().manual_seed(seed)
+    p = x[torch.randint(len(x), (hypotheses, 3), generator=g).to(x.device)]  # [K, 3, 3]
+    n = torch.linalg.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], dim=-1)
+    length = n.norm(dim=1)
+    n = n / length.clamp_min(1e-300)[:, None]
+    d = -(n * p[:, 0]).sum(1)
+    counts = sum(((chunk @ n.T + d).abs() < tolerance).sum(0) for chunk in x.split(1 << 16))
+    counts = torch.where(length > 1e-12 * x.abs().max() ** 2, counts, -1)  # collinear triples
+    best = int(counts.argmax())
+    inliers = x[(x @ n[best] + d[best]).abs() < tolerance]
+    if len(inliers) < max(3, min_fraction * len(x)):
         return None
-    return torch.tensor(plane, dtype=torch.float64)
+    c = inliers.mean(0)
+    normal = torch.linalg.svd(inliers - c, full_matrices=False).Vh[-1]
+    return torch.cat((normal, -(normal @ c)[None]))
 
 
 def _plane_distance(depth: Tensor, cams: PinholeCameras, plane: Tensor) -> Tensor:
@@ -114,6 +125,7 @@ def _plane_distance(depth: Tensor, cams: PinholeCameras, plane: Tensor) -> Tenso
     rays = torch.einsum("cij,hwj->chwi", torch.linalg.inv(cams.K.double()), pix)
     X = torch.einsum("cij,chwj->chwi", cams.c2w[:, :3, :3].double(), rays * depth.double()[..., None])
     X = X + cams.c2w[:, None, None, :3, 3].double()
+    plane = plane.to(X)
     return (X @ plane[:3] + plane[3]).abs()
 
 
@@ -160,7 +172,7 @@ def depth_agreement(source: GaussianMap, target: GaussianMap, T_target_source: S
     da, db = a.depth[..., 0], b.depth[..., 0]
     drawn_a, drawn_b = a.alpha[..., 0] > cfg.min_alpha, b.alpha[..., 0] > cfg.min_alpha
     both, either = drawn_a & drawn_b, drawn_a | drawn_b
-    plane = _dominant_plane(tgt.means, tol, cfg.plane_fraction) if cfg.skip_dominant_plane else None
+    plane = dominant_plane(tgt.means, tol, cfg.plane_fraction) if cfg.skip_dominant_plane else None
     if plane is not None:
         on_a = _plane_distance(da, cams, plane) < tol
         on_b = _plane_distance(db, cams, plane) < tol
