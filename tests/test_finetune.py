@@ -195,3 +195,41 @@ def test_command_line_refusal_and_help(tmp_path):
     res = subprocess.run([exe, "--help"], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0 and "--load-config" in res.stdout and "--views.random" in res.stdout
     assert "--mask-min-alpha" in res.stdout and "--submaps" in res.stdout
+
+
+def test_view_support_is_the_masked_blending_weight_of_the_per_pixel_reference():
+    from conftest import random_map
+    from test_lift import reference_weights
+
+    from siren_ns.finetune.prune import view_support
+    from siren_ns.render.cameras import orbit_cameras
+
+    gmap = random_map(25, sh_degree=1, seed=1, size=0.15)
+    gmap.means[0] = torch.tensor([0.0, 0.0, 50.0])  # above every camera's view
+    cams = orbit_cameras(torch.zeros(3), 2.5, 2, width=20, height=16, fov_x_deg=50)
+    masks = [torch.zeros(16, 20, dtype=torch.bool) for _ in range(2)]
+    masks[0][:, :10] = True
+    masks[1][4:12] = True
+    support = view_support(gmap, [(cams[i], masks[i]) for i in range(2)])
+    ref = sum(reference_weights(gmap, cams[i].viewmats[0], cams[i].K[0], 20, 16)[0][masks[i].reshape(-1)].sum(0)
+              for i in range(2))
+    assert (ref > 0).sum() >= 5 and (ref == 0).sum() >= 1  # some Gaussians seen, some not
+    torch.testing.assert_close(support, ref, atol=1e-4, rtol=1e-4)
+
+
+def test_prune_removes_what_the_views_do_not_supervise(fused, tmp_path):
+    from siren_ns.finetune.prune import dataset_views, view_support
+
+    _, _, config, digests = fused
+    probe = run(_cfg(config, tmp_path / "probe"))
+    support = view_support(read_map(config), dataset_views(probe.dataset))
+    threshold = float(support.median())
+    ft = run(_cfg(config, tmp_path / "pruned", prune=True, prune_min_weight=threshold))
+    kept = read_map(ft.config)
+    assert len(kept) == int((support >= threshold).sum()) < len(support)
+    history = read_fused_record(ft.config).history[-1]
+    assert history["pruned"] == len(support) - len(kept)
+    assert _digests(config.parent) == digests  # the fused run is untouched
+    with pytest.raises(FinetuneError, match="would remove every Gaussian"):
+        run(_cfg(config, tmp_path / "all", prune=True, prune_min_weight=1e12))
+    assert not list((tmp_path / "all").rglob("config.yml"))

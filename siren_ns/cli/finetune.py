@@ -28,6 +28,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from siren_ns.finetune.dataset import SubmapViews, write_finetune_dataset
+from siren_ns.finetune.prune import dataset_views, prune_checkpoint, view_support
 from siren_ns.finetune.views import ViewPlanConfig, plan_submap_views
 from siren_ns.io import MapReadError, read_map
 from siren_ns.io.fused_record import FusedRecord, read_fused_record, write_fused_record
@@ -74,6 +75,12 @@ class FinetuneConfig:
     """nerfstudio's visualiser during training (viewer: ns-viewer's web viewer while training)."""
     steps_per_save: int = 2000
     """Write a checkpoint every this many steps (and always at the end)."""
+    prune: bool = False
+    """Before training, remove the fused map's Gaussians that no view supervises: those whose blending weights,
+    summed over the masked-in pixels of every rendered view, stay under --prune-min-weight. Finetuning gives
+    them no gradient, so they would stay as they are (floaters outside every submap's views among them)."""
+    prune_min_weight: float = 0.5
+    """Pruning threshold, in pixels' worth of blending weight over all views."""
     save_only_latest_checkpoint: bool = True
     """Keep only the newest checkpoint (nerfstudio's default); off: keep one every --steps-per-save."""
 
@@ -117,6 +124,8 @@ def _check_options(cfg: FinetuneConfig, record: FusedRecord) -> list[int]:
     if cfg.views.width < 8 or cfg.views.height < 8:
         raise FinetuneError(f"--views.width/--views.height must be at least 8 pixels, got "
                             f"{cfg.views.width}x{cfg.views.height}")
+    if cfg.prune and not cfg.prune_min_weight > 0:
+        raise FinetuneError(f"--prune-min-weight must be positive, got {cfg.prune_min_weight}")
     if not 0 < cfg.mask_min_alpha <= 1:
         raise FinetuneError(f"--mask-min-alpha must be in (0, 1], got {cfg.mask_min_alpha}")
     n = len(record.submaps)
@@ -220,6 +229,17 @@ def run(cfg: FinetuneConfig, console: Optional[Console] = None) -> FinetuneResul
             if summary.dropped[k]:
                 line += f" ({summary.dropped[k]} left out: too little of the submap in them)"
             console.print(line if summary.written[k] else f"[yellow]{line}: this submap supervises nothing")
+        pruned = 0
+        if cfg.prune:
+            with console.status("measuring which Gaussians the views supervise"):
+                support = view_support(read_map(config), dataset_views(summary.transforms), device)
+            keep = support >= cfg.prune_min_weight
+            if not keep.any():
+                raise FinetuneError(f"{config}: --prune would remove every Gaussian: none gets "
+                                    f"{cfg.prune_min_weight} pixels of blending weight in the rendered views")
+            pruned = prune_checkpoint(ckpt, keep, staging / "pruned-start.ckpt")
+            console.print(f"pruned {pruned:,} of {len(support):,} Gaussians that no view supervises "
+                          f"(under {cfg.prune_min_weight} pixels of blending weight)")
         run_dir.parent.mkdir(parents=True, exist_ok=True)
         os.replace(staging, run_dir)
     except BaseException:
@@ -233,11 +253,12 @@ def run(cfg: FinetuneConfig, console: Optional[Console] = None) -> FinetuneResul
         history = record.history + [{
             "finetuned_from": str(config.resolve()), "checkpoint": str(ckpt), "step": step,
             "iterations": cfg.iterations, "submaps": chosen, "views": summary.written, "dropped": summary.dropped,
-            "mask_min_alpha": cfg.mask_min_alpha, "seed": cfg.seed,
+            "mask_min_alpha": cfg.mask_min_alpha, "seed": cfg.seed, "pruned": pruned,
         }]
         write_fused_record(FusedRecord(record.submaps, record.reference, record.drop_invalid, record.transform_json,
                                        history), run_dir)
-        tcfg = finetune_config(base, data=run_dir / "dataset", checkpoint=ckpt,
+        start = run_dir / "pruned-start.ckpt" if cfg.prune else ckpt
+        tcfg = finetune_config(base, data=run_dir / "dataset", checkpoint=start,
                                output_dir=output_dir, experiment=experiment, timestamp=timestamp,
                                iterations=cfg.iterations, device=device, vis=cfg.vis, seed=cfg.seed,
                                steps_per_save=cfg.steps_per_save,

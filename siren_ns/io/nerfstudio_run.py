@@ -133,7 +133,9 @@ def _torch_error_detail(e: BaseException) -> str:
     return detail[:200]
 
 
-def _load_checkpoint(path: Path) -> dict:
+def load_checkpoint(path: Path) -> dict:
+    """A nerfstudio checkpoint, loaded with weights_only (after register_safe_globals); MapReadError naming
+    the file when it is damaged, unreadable or holds more than tensors and plain data."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
@@ -250,7 +252,7 @@ def read_nerfstudio_run(config_path, drop_invalid: bool = False, step: int | Non
             raise MapReadError(config_path, f"no checkpoint of step {step} (steps: {sorted(found)})")
         ckpt_path, file_step = found[step], step
     register_safe_globals()
-    ckpt = _load_checkpoint(ckpt_path)
+    ckpt = load_checkpoint(ckpt_path)
     t = _pipeline_tensors(ckpt_path, ckpt["pipeline"])
     _check_shapes(ckpt_path, t, model_cfg.get("sh_degree"))
     t = {k: v.detach().contiguous() if k == "semantic" else v.detach().to(torch.float32).contiguous()
