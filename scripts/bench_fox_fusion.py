@@ -45,6 +45,8 @@ class BenchFoxFusion:
     """Finetuning views per submap (half orbit, half random)."""
     view_size: tuple[int, int] = (320, 240)
     """Finetuning views' width and height."""
+    prune: bool = False
+    """Finetune with --prune (Gaussians no view supervises removed first)."""
     register_args: str = "--force"
     """Extra ns-siren-register options, as one string (split like a shell line)."""
     reuse_registration: bool = False
@@ -155,7 +157,7 @@ def main(args: BenchFoxFusion) -> None:
     half = args.views // 2
     t0 = time.perf_counter()
     ft = finetune(FinetuneConfig(load_config=fused, output_dir=out / "finetune", iterations=args.iterations,
-                                 steps_per_save=args.save_every, save_only_latest_checkpoint=False,
+                                 steps_per_save=args.save_every, save_only_latest_checkpoint=False, prune=args.prune,
                                  device=args.device,
                                  views=ViewPlanConfig(orbit=half, random=args.views - half,
                                                       width=args.view_size[0], height=args.view_size[1])))

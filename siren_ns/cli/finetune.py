@@ -27,6 +27,7 @@ import tyro
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from siren_ns.finetune.coverage import TrainingCameras, training_cameras
 from siren_ns.finetune.dataset import SubmapViews, write_finetune_dataset
 from siren_ns.finetune.prune import dataset_views, prune_checkpoint, view_support
 from siren_ns.finetune.views import ViewPlanConfig, plan_submap_views
@@ -64,6 +65,9 @@ class FinetuneConfig:
     """Views rendered from each submap (orbits, inside and random views; resolution; field of view)."""
     mask_min_alpha: float = 0.5
     """A pixel supervises the fused map only where its submap's accumulated opacity reaches this."""
+    coverage_masks: bool = True
+    """Also mask each view to the part of its submap that the submap's own training cameras saw (for submaps
+    that are nerfstudio runs whose dataset is still where their config.yml says; .ply submaps: opacity only)."""
     min_coverage: float = 0.01
     """Views whose mask covers less than this fraction of the image are left out."""
     seed: int = 0
@@ -166,6 +170,21 @@ def _read_submaps(config: Path, record: FusedRecord, chosen: list[int], console:
     return maps
 
 
+def _coverage(k: int, path: Path, console: Console) -> Optional[TrainingCameras]:
+    """Submap k's training cameras, or None (a .ply, or a run whose dataset is not found: alpha masks only)."""
+    config = path / "config.yml" if path.is_dir() else path
+    try:
+        cams = training_cameras(config) if config.suffix == ".yml" else None
+    except (OSError, ValueError, KeyError, TypeError) as e:  # a dataset moved or rewritten since training
+        console.print(f"[yellow]submap {k}: its dataset's cameras are unreadable ({type(e).__name__}: {e})")
+        cams = None
+    if cams is None:
+        console.print(f"submap {k}: no training cameras found ({path}): its views are masked by its opacity alone")
+    else:
+        console.print(f"submap {k}: views masked to what its {len(cams.c2w)} training cameras saw")
+    return cams
+
+
 def _new_run_dir(output_dir: Path, experiment: str) -> tuple[Path, str]:
     base = datetime.datetime.now().strftime("%Y-%m-%d_%H%M%S")
     timestamp, k = base, 1
@@ -203,7 +222,9 @@ def run(cfg: FinetuneConfig, console: Optional[Console] = None) -> FinetuneResul
         raise FinetuneError(f"{config}: {e}") from None
     maps = _read_submaps(config, record, chosen, console)
     submaps = [SubmapViews(k, maps[k], record.submaps[k].T_fused_submap,
-                           plan_submap_views(maps[k], cfg.views, cfg.seed + k)) for k in chosen]
+                           plan_submap_views(maps[k], cfg.views, cfg.seed + k),
+                           _coverage(k, record.submaps[k].path, console) if cfg.coverage_masks else None)
+               for k in chosen]
 
     output_dir = (cfg.output_dir or config.resolve().parent.parent.parent.parent).resolve()
     experiment = cfg.experiment or (base.experiment_name if str(base.experiment_name).endswith("-finetuned")

@@ -6,7 +6,8 @@ and turns it, but the camera sees the same image. Per view (name `s<k>_<view>`, 
 
     images/s1_0007.png   RGBA, straight alpha: the submap's colour where it draws and its accumulated opacity,
                          so that nerfstudio composites it over the model's background as the model renders
-    masks/s1_0007.png    nerfstudio's per-image mask: 255 where the submap's alpha ≥ mask_min_alpha; only
+    masks/s1_0007.png    nerfstudio's per-image mask: 255 where the submap's alpha ≥ mask_min_alpha (and,
+                         given its training cameras, where they saw the pixel's surface point); only
                          those pixels supervise the fused map (one map's floaters do not overwrite another's
                          good region, and where a submap shows nothing it says nothing)
     depths/s1_0007.npy   float32 [H, W] expected camera-z depth in the fused frame's units (0: nothing drawn)
@@ -24,6 +25,7 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
+from siren_ns.finetune.coverage import TrainingCameras, covered_pixels
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.images import save_mask_png, save_png
@@ -44,6 +46,9 @@ class SubmapViews:
     """The submap's model coordinates -> the fused map's."""
     cameras: PinholeCameras
     """Views to render, camera-to-world in the submap's frame (OpenCV axes)."""
+    coverage: Optional[TrainingCameras] = None
+    """The submap's own training cameras (its frame): when given, a pixel supervises only where they saw its
+    surface point too."""
 
 
 @dataclass
@@ -99,6 +104,8 @@ def write_finetune_dataset(
         for j in range(len(sub.cameras)):
             rgba, alpha, depth = render_view(gmap, sub.cameras[j], device)
             mask = alpha >= mask_min_alpha
+            if sub.coverage is not None:
+                mask &= covered_pixels(depth, sub.cameras[j], sub.coverage)
             coverage = mask.float().mean().item()
             done += 1
             if coverage < min_coverage:
