@@ -367,3 +367,25 @@ def test_dominant_plane_finds_a_floor_among_clutter_and_none_in_a_blob():
     assert inliers >= 0.98 * reference  # the refit may gain or lose a few points at the band's edge
     assert dominant_plane(clutter, tolerance=0.01, min_fraction=0.4) is None
     assert dominant_plane(points[:50], tolerance=0.01, min_fraction=0.1) is None  # too few to tell
+
+
+def test_squared_residuals_match_the_direct_form():
+    """The matrix-product expansion that scores RANSAC's hypotheses against ‖s R p + t − q‖² computed directly
+    (in float64): float32 round-off may move a pair across the threshold only within a thin band around it."""
+    from siren_ns.registration.ransac import _residuals, squared_residuals
+
+    g = torch.Generator().manual_seed(4)
+    p, q = torch.randn(3000, 3, generator=g), torch.randn(3000, 3, generator=g)
+    p, q = p - p.mean(0), q - q.mean(0)
+    B = 64
+    R = torch.linalg.qr(torch.randn(B, 3, 3, generator=g)).Q
+    R = R * torch.sign(torch.linalg.det(R))[:, None, None]
+    s, t = torch.rand(B, generator=g) * 2 + 0.2, torch.randn(B, 3, generator=g) * 0.3
+    direct = _residuals(s.double(), R.double(), t.double(), p.double(), q.double()) ** 2
+    fast = squared_residuals(s, R, t, p, q)
+    assert fast.dtype == torch.float32 and fast.shape == (B, 3000)
+    assert (fast > -2e-5 * float(direct.max())).all()
+    torch.testing.assert_close(fast.double(), direct, atol=2e-5 * float(direct.max()), rtol=0)
+    thr2 = float(direct.median())
+    flipped = (fast < thr2) != (direct < thr2)
+    assert ((direct - thr2).abs()[flipped] < 2e-5 * float(direct.max())).all()

@@ -87,6 +87,18 @@ def _residuals(s: Tensor, R: Tensor, t: Tensor, p: Tensor, q: Tensor) -> Tensor:
     return (s[:, None, None] * torch.einsum("bij,ej->bei", R, p) + t[:, None] - q).norm(dim=-1)
 
 
+def squared_residuals(s: Tensor, R: Tensor, t: Tensor, p: Tensor, q: Tensor) -> Tensor:
+    """‖s R p + t − q‖² of every hypothesis at every pair, as one matrix product: s [B], R [B, 3, 3], t [B, 3];
+    p, q [E, 3] (centred: the expansion cancels terms of the size of the coordinates) -> [B, E].
+    ‖s R p + t − q‖² = s²‖p‖² + ‖t‖² + ‖q‖² + 2s (Rᵀt)·p − 2 t·q − 2s Σ_ij R_ij q_i p_j."""
+    E, B = len(p), len(s)
+    pairs = torch.cat(((q[:, :, None] * p[:, None, :]).reshape(E, 9), p, q, (p * p).sum(1, keepdim=True),
+                       (q * q).sum(1, keepdim=True), p.new_ones(E, 1)), 1)  # [E, 18]
+    hyp = torch.cat((-2 * s[:, None] * R.reshape(B, 9), 2 * s[:, None] * torch.einsum("bji,bj->bi", R, t), -2 * t,
+                     (s * s)[:, None], s.new_ones(B, 1), (t * t).sum(1, keepdim=True)), 1)  # [B, 18]
+    return hyp @ pairs.T
+
+
 def _sample_triplets(p: Tensor, q: Tensor, w: Tensor, n: int, cfg: RansacConfig, ext_s: float, ext_t: float,
                      g: torch.Generator) -> Tensor:
     """[K, 3] pair indices of triplets that pass the edge-ratio and spread checks (K <= n)."""
@@ -147,7 +159,7 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
         if not ok.any():
             continue
         s, R, t = s[ok], R[ok], t[ok]
-        inl = _residuals(s, R, t, ps, qs) < thr
+        inl = squared_residuals(s, R, t, ps, qs) < thr * thr
         cov = _coverage(inl, vid, n_vox)
         frac = inl.float().mean(1)
         top = torch.topk(cov, min(cfg.refit_top, len(cov))).indices
