@@ -7,7 +7,7 @@ map, (c) the fused map after finetuning, at each checkpoint; the fraction of the
         --reference-run
     .venv/bin/python scripts/bench_fox_fusion.py bench_out/fox_pairs/heldout --iterations 600 --save-every 150
 
-Writes PAIR/fusion_eval/{fusion_eval.json, renders/<stage>/<photo>.png}; prints a table. The pair must be
+Writes PAIR/fusion_eval/{LABEL_eval.json, LABEL_renders.png, renders/<stage>/<photo>.png}; prints a table. The pair must be
 built with --holdout-every and --reference-run.
 """
 
@@ -47,6 +47,10 @@ class BenchFoxFusion:
     """Finetuning views' width and height."""
     prune: bool = False
     """Finetune with --prune (Gaussians no view supervises removed first)."""
+    densify: bool = False
+    """Finetune with --densify (splatfacto's refinement on)."""
+    label: str = "finetune"
+    """Sub-folder of OUT for this finetuning (compare settings on one registration with --reuse-registration)."""
     register_args: str = "--force"
     """Extra ns-siren-register options, as one string (split like a shell line)."""
     reuse_registration: bool = False
@@ -156,8 +160,9 @@ def main(args: BenchFoxFusion) -> None:
 
     half = args.views // 2
     t0 = time.perf_counter()
-    ft = finetune(FinetuneConfig(load_config=fused, output_dir=out / "finetune", iterations=args.iterations,
+    ft = finetune(FinetuneConfig(load_config=fused, output_dir=out / args.label, iterations=args.iterations,
                                  steps_per_save=args.save_every, save_only_latest_checkpoint=False, prune=args.prune,
+                                 densify=args.densify,
                                  device=args.device,
                                  views=ViewPlanConfig(orbit=half, random=args.views - half,
                                                       width=args.view_size[0], height=args.view_size[1])))
@@ -167,7 +172,7 @@ def main(args: BenchFoxFusion) -> None:
     rows = []
     a, b = results["reference"]["psnr"], results["fused"]["psnr"]
     for step, path in ckpts:
-        q = quality(read_nerfstudio_run(ft.config, step=step), f"finetune_{step - start_step}")
+        q = quality(read_nerfstudio_run(ft.config, step=step), f"{args.label}_{step - start_step}")
         # a checkpoint's training time: the run's training seconds less the time its later checkpoints took
         seconds = max(0.0, train_s - (end - path.stat().st_mtime))
         # the gap closed means something only where the fusion is worse than the reference
@@ -176,7 +181,7 @@ def main(args: BenchFoxFusion) -> None:
         rows.append(q)
     results["finetuned"] = rows
     out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out / "fusion_eval.json", json.dumps(results, indent=2) + "\n")
+    write_text_atomic(out / f"{args.label}_eval.json", json.dumps(results, indent=2) + "\n")
     print(f"\n| map | PSNR (dB) | SSIM | Gaussians | floaters | gap closed |\n|---|---|---|---|---|---|")
     for name in ("reference", "target_only", "fused"):
         r = results[name]
@@ -187,9 +192,9 @@ def main(args: BenchFoxFusion) -> None:
         g = "(fused ≥ reference)" if r["gap_closed"] is None else f"{100 * r['gap_closed']:.0f} %"
         print(f"| finetuned {r['iterations']} it{t} | {r['psnr']:.2f} ± {r['psnr_std']:.2f} | {r['ssim']:.3f} | "
               f"{r['gaussians']:,} | {r['floaters']:,} | {g} |")
-    stages = ["photo", "reference", "target_only", "fused"] + [f"finetune_{r['iterations']}" for r in rows]
-    montage(out / "renders", stages, photos.names[:3], out / "renders.png")
-    print(f"wrote {out / 'fusion_eval.json'} and {out / 'renders.png'}")
+    stages = ["photo", "reference", "target_only", "fused"] + [f"{args.label}_{r['iterations']}" for r in rows]
+    montage(out / "renders", stages, photos.names[:3], out / f"{args.label}_renders.png")
+    print(f"wrote {out / f'{args.label}_eval.json'} and {out / f'{args.label}_renders.png'}")
 
 
 if __name__ == "__main__":

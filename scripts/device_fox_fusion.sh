@@ -6,7 +6,7 @@
 #   bash scripts/device_fox_fusion.sh
 # The machine's image lacks open3d and pycolmap: registration takes the semantic route (the geometric one
 # needs open3d's FPFH) and the fine stage its default dense-flow matches. Results: $OUT/log.txt,
-# $OUT/fusion_eval.json, $OUT/pair.json, $OUT/transform.json, $OUT/renders.png.
+# $OUT/finetune_eval.json, $OUT/pair.json, $OUT/transform.json, $OUT/finetune_renders.png.
 set -o pipefail
 T0=$(date +%s)
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -30,9 +30,9 @@ reg="--force"
 python3 -c "import open3d" 2>/dev/null || reg="--force --coarse.route semantic"
 python3 scripts/bench_fox_fusion.py /tmp/fox/heldout --device cuda --iterations "$FT_ITERS" --save-every "$FT_SAVE" \
   --views 48 --view-size 480 360 --register-args "$reg" 2>&1 | grep --line-buffered -v "^I20"
-cp /tmp/fox/heldout/fusion_eval/fusion_eval.json "$OUT/" 2>/dev/null
+cp /tmp/fox/heldout/fusion_eval/finetune_eval.json "$OUT/" 2>/dev/null
 cp /tmp/fox/heldout/fusion_eval/registration/transform.json "$OUT/" 2>/dev/null
-cp /tmp/fox/heldout/fusion_eval/renders.png "$OUT/" 2>/dev/null
+cp /tmp/fox/heldout/fusion_eval/finetune_renders.png "$OUT/" 2>/dev/null
 echo "total $(( $(date +%s) - T0 )) s"
 }
 main 2>&1 | tee "$OUT/log.txt"

@@ -233,3 +233,18 @@ def test_prune_removes_what_the_views_do_not_supervise(fused, tmp_path):
     with pytest.raises(FinetuneError, match="would remove every Gaussian"):
         run(_cfg(config, tmp_path / "all", prune=True, prune_min_weight=1e12))
     assert not list((tmp_path / "all").rglob("config.yml"))
+
+
+def test_finetuning_leaves_splatfactos_refinement_off_unless_asked(tmp_path):
+    from siren_ns.method.config import semantic_splatfacto_config
+    from siren_ns.method.finetune import finetune_config
+
+    base = semantic_splatfacto_config()
+    kw = dict(data=tmp_path, checkpoint=tmp_path / "step-000000100.ckpt", output_dir=tmp_path, experiment="x",
+              timestamp="t", iterations=5000, device="cpu", start_step=100)
+    off = finetune_config(base, **kw).pipeline.model
+    assert off.stop_split_at == 0  # no split, clone or cull at any step
+    assert off.reset_alpha_every * off.refine_every > 5100  # no opacity reset before the last step
+    on = finetune_config(base, densify=True, **kw).pipeline.model
+    assert (on.stop_split_at, on.reset_alpha_every) == (base.pipeline.model.stop_split_at,
+                                                        base.pipeline.model.reset_alpha_every)

@@ -79,6 +79,11 @@ class FinetuneConfig:
     """nerfstudio's visualiser during training (viewer: ns-viewer's web viewer while training)."""
     steps_per_save: int = 2000
     """Write a checkpoint every this many steps (and always at the end)."""
+    densify: bool = False
+    """splatfacto's refinement while finetuning (split, clone, cull, opacity resets, on its schedule counted from
+    the fused run's step). Off: the fused map's Gaussians are optimised as they are. Measured on a real fox pair
+    (CPU, 800 iterations): with it, held-out PSNR fell from 22.4 dB to 18.6 dB once refinement began at step 500,
+    and floaters grew from 136 to 4k."""
     prune: bool = False
     """Before training, remove the fused map's Gaussians that no view supervises: those whose blending weights,
     summed over the masked-in pixels of every rendered view, stay under --prune-min-weight. Finetuning gives
@@ -283,7 +288,8 @@ def run(cfg: FinetuneConfig, console: Optional[Console] = None) -> FinetuneResul
                                output_dir=output_dir, experiment=experiment, timestamp=timestamp,
                                iterations=cfg.iterations, device=device, vis=cfg.vis, seed=cfg.seed,
                                steps_per_save=cfg.steps_per_save,
-                               save_only_latest_checkpoint=cfg.save_only_latest_checkpoint)
+                               save_only_latest_checkpoint=cfg.save_only_latest_checkpoint,
+                               densify=cfg.densify, start_step=step)
         console.print(f"training {config.parent.name} further for {cfg.iterations} iterations on "
                       f"{summary.n_views} views (from step {step}, on {device})")
         trainer = train(tcfg)

@@ -37,7 +37,8 @@ def load_trainer_config(config_path: Path):
 
 def finetune_config(base, *, data: Path, checkpoint: Path, output_dir: Path, experiment: str,
                     timestamp: str, iterations: int, device: str, vis: str = "tensorboard", seed: int = 0,
-                    steps_per_save: int = 2000, save_only_latest_checkpoint: bool = True):
+                    steps_per_save: int = 2000, save_only_latest_checkpoint: bool = True,
+                    densify: bool = False, start_step: int = 0):
     """A copy of `base` (a TrainerConfig) that continues its run from `checkpoint` (a step-*.ckpt) for
     `iterations` steps on the dataset at `data`, into OUTPUT_DIR/EXPERIMENT/semantic-splatfacto/TIMESTAMP/.
     The checkpoint is named by `load_checkpoint`, not `load_dir`/`load_step`: eval_setup (ns-viewer, ns-export)
@@ -48,7 +49,9 @@ def finetune_config(base, *, data: Path, checkpoint: Path, output_dir: Path, exp
       depth files in their own units, every view for training (eval_mode "all");
     - the datamanager serves no encoder features (`semantic_targets` off): a fused map carries baked ones;
     - the model's from-scratch warm-ups are off: no downscaled images at first (num_downscales 0), and every
-      SH degree from the first steps (sh_degree_interval 1), since the map is trained already.
+      SH degree from the first steps (sh_degree_interval 1), since the map is trained already;
+    - unless `densify`, splatfacto's refinement is off (no split, clone, cull or opacity reset): the map's
+      Gaussians are optimised as they are (`start_step`: the checkpoint's, for the reset schedule).
     """
     cfg = copy.deepcopy(base)
     data = Path(data)
@@ -67,6 +70,9 @@ def finetune_config(base, *, data: Path, checkpoint: Path, output_dir: Path, exp
     model = cfg.pipeline.model
     model.num_downscales = 0
     model.sh_degree_interval = 1
+    if not densify:  # no split, clone or cull, and no opacity reset before the run ends
+        model.stop_split_at = 0
+        model.reset_alpha_every = max(model.reset_alpha_every, (start_step + iterations) // model.refine_every + 2)
     cfg.load_dir, cfg.load_step, cfg.load_checkpoint, cfg.load_config = None, None, Path(checkpoint), None
     cfg.max_num_iterations = int(iterations)
     cfg.steps_per_save = int(steps_per_save)
