@@ -156,9 +156,10 @@ class ViewerCheck:
 
 
 def check_viewer(config: Path, timeout: float = 240.0, settle: float = 10.0, window: tuple[int, int] = (1280, 800),
-                 chromium: Optional[str] = None, viewer_log: Optional[Path] = None) -> ViewerCheck:
+                 chromium: Optional[str] = None, viewer_log: Optional[Path] = None, zoom_out: int = 0) -> ViewerCheck:
     """Start ns-viewer on `config` and Chromium on it; wait for the first rendered frame (at most `timeout` s),
-    then `settle` s more, and take a screenshot. Both processes are stopped before returning."""
+    turn the mouse wheel `zoom_out` notches over the render area (as a user backs out of viser's default
+    camera), wait `settle` s more, and take a screenshot. Both processes are stopped before returning."""
     chromium = chromium or find_chromium()
     if chromium is None:
         raise ViewerCheckError(f"no Chromium found (looked for {', '.join(CHROMIUM_NAMES)}; Debian: apt-get install "
@@ -214,6 +215,9 @@ def check_viewer(config: Path, timeout: float = 240.0, settle: float = 10.0, win
                         if result.first_frame is None:
                             result.first_frame = decode_image(img)
                             result.first_frame_seconds = time.monotonic() - t0
+                            for _ in range(zoom_out):
+                                tools.send("Input.dispatchMouseEvent", type="mouseWheel", x=window[0] // 3,
+                                           y=window[1] // 2, deltaX=0, deltaY=200)
                             t_shot = time.monotonic() + settle
                 if viewer.poll() is not None:
                     raise ViewerCheckError(f"ns-viewer exited with status {viewer.returncode}")
@@ -245,9 +249,11 @@ def main() -> None:
     p.add_argument("config", type=Path, help="the run's config.yml")
     p.add_argument("--out", type=Path, default=Path("bench_out/viewer"), help="folder for frame.png, screenshot.png")
     p.add_argument("--timeout", type=float, default=240.0)
+    p.add_argument("--settle", type=float, default=10.0, help="seconds from the first frame to the screenshot")
+    p.add_argument("--zoom-out", type=int, default=0, help="mouse-wheel notches backing out of the default camera")
     a = p.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
-    r = check_viewer(a.config, timeout=a.timeout, viewer_log=a.out / "ns-viewer.log")
+    r = check_viewer(a.config, timeout=a.timeout, settle=a.settle, viewer_log=a.out / "ns-viewer.log", zoom_out=a.zoom_out)
     for name, img in (("frame", r.first_frame), ("screenshot", r.screenshot)):
         if img is not None:
             save_png(a.out / f"{name}.png", torch.from_numpy(img.copy()).float() / 255)
