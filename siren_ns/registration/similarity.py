@@ -38,19 +38,18 @@ def mutual_top_k(a: Tensor, b: Tensor, k: int, chunk: int = 2048) -> tuple[TopK,
     """
     ka, kb = min(k, len(b)), min(k, len(a))
     a_sims, a_idx = [], []
-    b_sims = torch.full((len(b), kb), -2.0)
-    b_idx = torch.zeros((len(b), kb), dtype=torch.long)
+    b_sims = torch.full((kb, len(b)), -2.0)
+    b_idx = torch.zeros((kb, len(b)), dtype=torch.long)
     for i in range(0, len(a), chunk):
         sims = a[i:i + chunk] @ b.T
         v, j = torch.topk(sims, ka, dim=1)
         a_sims.append(v)
         a_idx.append(j)
-        # b's side along rows too: top-k over a strided dimension is several times slower than a transpose
-        vc, jc = torch.topk(sims.T.contiguous(), min(kb, sims.shape[0]), dim=1)
-        both_v, both_j = torch.cat((b_sims, vc), 1), torch.cat((b_idx, jc + i), 1)
-        top = torch.topk(both_v, kb, dim=1).indices
-        b_sims, b_idx = torch.gather(both_v, 1, top), torch.gather(both_j, 1, top)
-    return TopK(torch.cat(a_sims), torch.cat(a_idx)), TopK(b_sims, b_idx)
+        vc, jc = torch.topk(sims, min(kb, sims.shape[0]), dim=0)
+        both_v, both_j = torch.cat((b_sims, vc)), torch.cat((b_idx, jc + i))
+        top = torch.topk(both_v, kb, dim=0).indices
+        b_sims, b_idx = torch.gather(both_v, 0, top), torch.gather(both_j, 0, top)
+    return TopK(torch.cat(a_sims), torch.cat(a_idx)), TopK(b_sims.T.contiguous(), b_idx.T.contiguous())
 
 
 def crowd(a: Tensor, b_sample: Tensor, best: Tensor, margin: float, chunk: int = 4096) -> Tensor:
