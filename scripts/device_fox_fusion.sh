@@ -29,7 +29,7 @@ echo "pair trained at $(( $(date +%s) - T0 )) s"
 reg="--force"
 python3 -c "import open3d" 2>/dev/null || reg="--force --coarse.route semantic"
 python3 scripts/bench_fox_fusion.py /tmp/fox/heldout --device cuda --iterations "$FT_ITERS" --save-every "$FT_SAVE" \
-  --views 48 --view-size 480 360 --register-args "$reg" 2>&1 | grep --line-buffered -v "^I20"
+  --views 48 --view-size 480 360 --register-args="$reg" 2>&1 | grep --line-buffered -v "^I20"
 cp /tmp/fox/heldout/fusion_eval/finetune_eval.json "$OUT/" 2>/dev/null
 cp /tmp/fox/heldout/fusion_eval/registration/transform.json "$OUT/" 2>/dev/null
 cp /tmp/fox/heldout/fusion_eval/finetune_renders.png "$OUT/" 2>/dev/null
