@@ -14,8 +14,8 @@ from torch import Tensor
 
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
+from siren_ns.io.nerfstudio_dataset import frame_pinhole
 from siren_ns.render import PinholeCameras, render_map
-from siren_ns.render.cameras import OPENCV_TO_OPENGL
 
 
 @dataclass
@@ -59,12 +59,12 @@ def read_heldout_photos(capture: Path, names: list[str], folder: str) -> Heldout
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise FileNotFoundError(f"{path}: not a readable image")
-        sx, sy = bgr.shape[1] / float(meta["w"]), bgr.shape[0] / float(meta["h"])
-        K = np.array([[meta["fl_x"] * sx, 0, meta["cx"] * sx], [0, meta["fl_y"] * sy, meta["cy"] * sy], [0, 0, 1]])
+        c2w, K, (w, h) = frame_pinhole(by_name[name], meta)
+        K = np.diag([bgr.shape[1] / w, bgr.shape[0] / h, 1.0]) @ K.numpy()  # the folder's image size
         und, K_new = _undistort(bgr, K, dist) if np.any(dist) else (bgr, K)
         images.append(torch.from_numpy(und[..., ::-1].copy()).float() / 255.0)
         Ks.append(torch.from_numpy(K_new).float())
-        c2ws.append(torch.tensor(by_name[name]["transform_matrix"], dtype=torch.float64) @ OPENCV_TO_OPENGL)
+        c2ws.append(c2w)
     shapes = {tuple(im.shape) for im in images}
     if len(shapes) != 1:
         raise ValueError(f"{capture / folder}: held-out photos differ in size after undistortion: {sorted(shapes)}")

@@ -36,6 +36,8 @@ from siren_ns.io.fused_record import FusedRecord, read_fused_record, write_fused
 from siren_ns.io.nerfstudio_run import newest_checkpoint, read_run_config
 
 METHOD_NAME = "semantic-splatfacto"
+PRUNED_START = "pruned-start.ckpt"
+"""With --prune: the pruned copy of the fused checkpoint that training starts from, in the new run's folder."""
 
 
 class FinetuneError(SystemExit):
@@ -263,7 +265,7 @@ def run(cfg: FinetuneConfig, console: Optional[Console] = None) -> FinetuneResul
             if not keep.any():
                 raise FinetuneError(f"{config}: --prune would remove every Gaussian: none gets "
                                     f"{cfg.prune_min_weight} pixels of blending weight in the rendered views")
-            pruned = prune_checkpoint(ckpt, keep, staging / "pruned-start.ckpt")
+            pruned = prune_checkpoint(ckpt, keep, staging / PRUNED_START)
             console.print(f"pruned {pruned:,} of {len(support):,} Gaussians that no view supervises "
                           f"(under {cfg.prune_min_weight} pixels of blending weight)")
         run_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -283,7 +285,7 @@ def run(cfg: FinetuneConfig, console: Optional[Console] = None) -> FinetuneResul
         }]
         write_fused_record(FusedRecord(record.submaps, record.reference, record.drop_invalid, record.transform_json,
                                        history), run_dir)
-        start = run_dir / "pruned-start.ckpt" if cfg.prune else ckpt
+        start = run_dir / PRUNED_START if cfg.prune else ckpt
         tcfg = finetune_config(base, data=run_dir / "dataset", checkpoint=start,
                                output_dir=output_dir, experiment=experiment, timestamp=timestamp,
                                iterations=cfg.iterations, device=device, vis=cfg.vis, seed=cfg.seed,

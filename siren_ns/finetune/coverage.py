@@ -12,10 +12,11 @@ from typing import Optional
 import torch
 from torch import Tensor
 
+from siren_ns.io.nerfstudio_dataset import frame_pinhole
 from siren_ns.io.nerfstudio_run import read_run_config
 from siren_ns.registration.frames import model_from_data
 from siren_ns.render import PinholeCameras
-from siren_ns.render.cameras import OPENCV_TO_OPENGL
+from siren_ns.render.cameras import surface_points
 
 
 @dataclass
@@ -56,13 +57,9 @@ def training_cameras(config: Path) -> Optional[TrainingCameras]:
         return None
     meta = json.loads(transforms.read_text(encoding="utf-8"))
     T_model_data = model_from_data(json.loads(dp_path.read_text(encoding="utf-8")))
-    c2w, K, size = [], [], []
-    for f in meta["frames"]:
-        get = lambda k: f.get(k, meta.get(k))  # noqa: E731 - per-frame intrinsics override the shared ones
-        c2w.append(torch.tensor(f["transform_matrix"], dtype=torch.float64) @ OPENCV_TO_OPENGL)
-        K.append(torch.tensor([[get("fl_x"), 0, get("cx")], [0, get("fl_y"), get("cy")], [0, 0, 1]], dtype=torch.float64))
-        size.append(torch.tensor([float(get("w")), float(get("h"))], dtype=torch.float64))
-    return TrainingCameras(T_model_data.apply_to_poses(torch.stack(c2w)), torch.stack(K), torch.stack(size))
+    c2w, K, size = zip(*(frame_pinhole(f, meta) for f in meta["frames"]))
+    return TrainingCameras(T_model_data.apply_to_poses(torch.stack(c2w)), torch.stack(K),
+                           torch.tensor(size, dtype=torch.float64))
 
 
 def seen_by(points: Tensor, cams: TrainingCameras) -> Tensor:
@@ -79,10 +76,5 @@ def seen_by(points: Tensor, cams: TrainingCameras) -> Tensor:
 def covered_pixels(depth: Tensor, camera: PinholeCameras, cams: TrainingCameras) -> Tensor:
     """[H, W] bool: pixels of a one-camera render whose surface point (camera-z `depth` [H, W]) the training
     cameras saw."""
-    H, W = depth.shape
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64) + 0.5, torch.arange(W, dtype=torch.float64) + 0.5,
-                          indexing="ij")
-    rays = torch.stack((u, v, torch.ones_like(u)), -1).reshape(-1, 3) @ torch.linalg.inv(camera.K[0].double()).T
-    c2w = camera.c2w[0].double()
-    X = (rays * depth.double().reshape(-1, 1).cpu()) @ c2w[:3, :3].T + c2w[:3, 3]
-    return seen_by(X, cams).reshape(H, W)
+    X = surface_points(depth.cpu()[None], camera)[0]
+    return seen_by(X.reshape(-1, 3), cams).reshape(depth.shape)

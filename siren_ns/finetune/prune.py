@@ -13,10 +13,10 @@ from torch import Tensor
 
 from siren_ns.gaussians import GaussianMap
 from siren_ns.io.atomic import atomic_path
+from siren_ns.io.nerfstudio_dataset import frame_pinhole
 from siren_ns.io.nerfstudio_run import GAUSS_PREFIX, load_checkpoint, register_safe_globals
 from siren_ns.registration.lift import weighted_feature_sums
 from siren_ns.render import PinholeCameras
-from siren_ns.render.cameras import OPENCV_TO_OPENGL
 
 
 def dataset_views(transforms: Path) -> list[tuple[PinholeCameras, Tensor]]:
@@ -25,13 +25,11 @@ def dataset_views(transforms: Path) -> list[tuple[PinholeCameras, Tensor]]:
     meta = json.loads(transforms.read_text(encoding="utf-8"))
     views = []
     for f in meta["frames"]:
-        c2w = torch.tensor(f["transform_matrix"], dtype=torch.float64) @ OPENCV_TO_OPENGL
-        K = torch.tensor([[f["fl_x"], 0, f["cx"]], [0, f["fl_y"], f["cy"]], [0, 0, 1]], dtype=torch.float32)
+        c2w, K, (w, h) = frame_pinhole(f)
         mask = cv2.imread(str(transforms.parent / f["mask_path"]), cv2.IMREAD_GRAYSCALE)
         if mask is None:
             raise FileNotFoundError(f"{transforms.parent / f['mask_path']}: mask not readable")
-        views.append((PinholeCameras(c2w[None].float(), K[None], int(f["w"]), int(f["h"])),
-                      torch.from_numpy(mask > 127)))
+        views.append((PinholeCameras(c2w[None].float(), K[None].float(), w, h), torch.from_numpy(mask > 127)))
     return views
 
 

@@ -87,6 +87,15 @@ def frame_entry(file_path: str, c2w: torch.Tensor, K: torch.Tensor, width: int, 
     }
 
 
+def frame_pinhole(frame: dict, meta: Optional[dict] = None) -> tuple[torch.Tensor, torch.Tensor, tuple[int, int]]:
+    """The inverse of `frame_entry`: a transforms.json frame's (c2w [4, 4] float64, OpenCV axes; K [3, 3] float64;
+    (width, height)), its intrinsics its own or, where it has none, the file's shared ones in `meta`."""
+    get = lambda k: frame[k] if k in frame else (meta or {})[k]  # noqa: E731
+    c2w = torch.tensor(frame["transform_matrix"], dtype=torch.float64) @ OPENCV_TO_OPENGL
+    K = torch.tensor([[get("fl_x"), 0, get("cx")], [0, get("fl_y"), get("cy")], [0, 0, 1]], dtype=torch.float64)
+    return c2w, K, (int(get("w")), int(get("h")))
+
+
 def write_transforms(out_dir, frames: list, ply_file_path: Optional[str] = None) -> Path:
     """Write OUT_DIR/transforms.json (PINHOLE cameras) listing `frames` (`frame_entry` dicts), atomically.
     -> its path"""

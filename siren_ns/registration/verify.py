@@ -17,7 +17,7 @@ from torch import Tensor
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.render import render_map
-from siren_ns.render.cameras import PinholeCameras, intrinsics, ring_cameras
+from siren_ns.render.cameras import PinholeCameras, intrinsics, ring_cameras, surface_points
 from siren_ns.render.view_planning import principal_frame
 
 
@@ -118,13 +118,7 @@ def dominant_plane(points: Tensor, tolerance: float, min_fraction: float, hypoth
 
 def _plane_distance(depth: Tensor, cams: PinholeCameras, plane: Tensor) -> Tensor:
     """|n·X + d| of each pixel's surface point X (camera-z depth) for the plane (n [3], d). depth: [C, H, W]"""
-    H, W = depth.shape[1:]
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64) + 0.5, torch.arange(W, dtype=torch.float64) + 0.5,
-                          indexing="ij")
-    pix = torch.stack((u, v, torch.ones_like(u)), -1)  # [H, W, 3]
-    rays = torch.einsum("cij,hwj->chwi", torch.linalg.inv(cams.K.double()), pix)
-    X = torch.einsum("cij,chwj->chwi", cams.c2w[:, :3, :3].double(), rays * depth.double()[..., None])
-    X = X + cams.c2w[:, None, None, :3, 3].double()
+    X = surface_points(depth, cams)
     plane = plane.to(X)
     return (X @ plane[:3] + plane[3]).abs()
 

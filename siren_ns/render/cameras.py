@@ -88,3 +88,17 @@ def ring_cameras(center: torch.Tensor, radius: float, n: int, width: int, height
     target = center + 0.2 * radius * (torch.rand(n, 3, generator=g, dtype=torch.float64) - 0.5)
     c2w = look_at(eye, target, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).float()
     return PinholeCameras(c2w, intrinsics(fov_x_deg, width, height).expand(n, 3, 3).clone(), width, height)
+
+
+def surface_points(depth: Tensor, cams: PinholeCameras) -> Tensor:
+    """World points of every pixel's surface: camera-z `depth` [C, H, W] of renders from `cams` (pixel centres
+    at +0.5) -> [C, H, W, 3] float64."""
+    H, W = depth.shape[1:]
+    dev = depth.device
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64, device=dev) + 0.5,
+                          torch.arange(W, dtype=torch.float64, device=dev) + 0.5, indexing="ij")
+    pix = torch.stack((u, v, torch.ones_like(u)), -1)  # [H, W, 3]
+    K, c2w = cams.K.to(dev).double(), cams.c2w.to(dev).double()
+    rays = torch.einsum("cij,hwj->chwi", torch.linalg.inv(K), pix)
+    X = torch.einsum("cij,chwj->chwi", c2w[:, :3, :3], rays * depth.double()[..., None])
+    return X + c2w[:, None, None, :3, 3]
