@@ -95,6 +95,7 @@ class _DevTools:
         import websocket
 
         self.ws = websocket.create_connection(ws_url, timeout=timeout, suppress_origin=True)
+        self.timeout = timeout
         self.next_id = 0
         self.events: list[dict] = []
 
@@ -122,6 +123,8 @@ class _DevTools:
                 self.events.append(json.loads(self.ws.recv()))
         except websocket.WebSocketTimeoutException:
             pass
+        finally:  # commands wait for their answer as long as the connection allows (a screenshot takes seconds)
+            self.ws.settimeout(self.timeout)
         out, self.events = self.events, []
         return out
 
