@@ -158,7 +158,7 @@ def test_finetuned_run_opens_in_nerfstudio_and_finetunes_again(finetuned, tmp_pa
 
 
 def test_bad_inputs_fail_before_training_and_write_nothing(fused, finetuned, tmp_path):
-    from siren_ns.io.run_writer import write_nerfstudio_run
+    from siren_ns.method.run_format import write_nerfstudio_run
 
     root, _, config, before = fused
     out = tmp_path / "out"

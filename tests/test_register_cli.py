@@ -160,7 +160,7 @@ def test_command_is_installed_with_help():
 
 
 def test_nerfstudio_runs_as_inputs_report_data_frames_too(maps, tmp_path):
-    from siren_ns.io.run_writer import write_nerfstudio_run
+    from siren_ns.method.run_format import write_nerfstudio_run
 
     _, pair = maps
     a = write_nerfstudio_run(pair.target, tmp_path / "runs", "robot_a", n_views=2, width=64, height=48)

@@ -88,7 +88,7 @@ def test_heldout_feature_cosine_beats_mean_feature_baseline(trained):
 
 @pytest.fixture(scope="module")
 def written_run(tmp_path_factory):
-    from siren_ns.io.run_writer import write_nerfstudio_run
+    from siren_ns.method.run_format import write_nerfstudio_run
 
     gmap = make_scene(SceneConfig(n_gaussians=4000, sh_degree=2))
     gmap.features = torch.randn(len(gmap), 16).half()

@@ -23,7 +23,7 @@ from siren_ns.geometry.sim3 import Sim3
 from siren_ns.io import MapReadError, read_map, write_ply
 from siren_ns.io.atomic import write_text_atomic
 from siren_ns.io.fused_record import FusedRecord, Submap, write_fused_record
-from siren_ns.io.run_writer import write_nerfstudio_run
+from siren_ns.method.run_format import write_nerfstudio_run
 from siren_ns.registration.frames import in_data_frames
 from siren_ns.registration.fuse import FuseConfig, fuse
 from siren_ns.registration.fine import FineConfig

@@ -18,6 +18,7 @@ from nerfstudio.plugins.types import MethodSpecification
 from siren_ns.method.datamanager import SemanticDatamanagerConfig
 from siren_ns.method.model import SemanticSplatfactoModelConfig
 from siren_ns.io.nerfstudio_run import register_safe_globals
+from siren_ns.method.run_format import METHOD_NAME
 
 MAX_STEPS = 30000
 
@@ -53,7 +54,7 @@ def _adam(lr: float, final: float | None = None, warmup: int = 0, fused: bool | 
 def semantic_splatfacto_config() -> TrainerConfig:
     # splatfacto's published schedule and learning rates, plus the semantic field's own group.
     return TrainerConfig(
-        method_name="semantic-splatfacto",
+        method_name=METHOD_NAME,
         steps_per_eval_image=100,
         steps_per_eval_batch=0,
         steps_per_save=2000,

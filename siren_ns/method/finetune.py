@@ -14,8 +14,7 @@ import yaml
 
 from siren_ns.method.config import semantic_splatfacto_config  # noqa: F401 - registers torch's safe globals
 from siren_ns.method.datamanager import SemanticDatamanagerConfig
-
-METHOD_NAME = "semantic-splatfacto"
+from siren_ns.method.run_format import METHOD_NAME, read_as_written
 
 
 def load_trainer_config(config_path: Path):
@@ -62,8 +61,7 @@ def finetune_config(base, *, data: Path, checkpoint: Path, output_dir: Path, exp
         dm.semantic_targets = False
     dp = dm.dataparser
     dp.data = data
-    dp.orientation_method, dp.center_method, dp.auto_scale_poses, dp.scale_factor = "none", "none", False, 1.0
-    dp.load_3D_points = False
+    read_as_written(dp)
     dp.downscale_factor = 1
     dp.depth_unit_scale_factor = 1.0
     dp.eval_mode = "all"

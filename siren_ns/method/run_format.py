@@ -1,4 +1,6 @@
-"""Writing a GaussianMap as a nerfstudio run that ns-viewer, ns-export and ns-siren-finetune open.
+"""semantic-splatfacto's run format, owned here (siren_ns.io only reads runs): a GaussianMap written as a
+nerfstudio run that ns-viewer, ns-export and ns-siren-finetune open, and the dataparser settings of a dataset
+rendered from a map (ns-siren-register's and ns-siren-finetune's). Imports nerfstudio only when writing.
 
 Layout (nerfstudio's): OUT/<experiment>/semantic-splatfacto/<timestamp>/
     config.yml                        semantic-splatfacto, baked features only (no field)
@@ -26,6 +28,15 @@ from siren_ns.render import PinholeCameras
 from siren_ns.render.view_planning import plan_views
 
 METHOD_NAME = "semantic-splatfacto"
+"""ns-train's name of the method, and the folder of its runs: OUT/<experiment>/semantic-splatfacto/<timestamp>/."""
+
+
+def read_as_written(dataparser) -> None:
+    """Set a NerfstudioDataParserConfig to read a rendered dataset as written: its poses are in the map's own
+    frame, so no orientation, centring or scaling, and no SfM points."""
+    dataparser.orientation_method, dataparser.center_method = "none", "none"
+    dataparser.auto_scale_poses, dataparser.scale_factor = False, 1.0
+    dataparser.load_3D_points = False
 
 
 def _run_config(gmap: GaussianMap, output_dir: Path, experiment: str, timestamp: str, data: Path, n_images: int):
@@ -40,8 +51,7 @@ def _run_config(gmap: GaussianMap, output_dir: Path, experiment: str, timestamp:
     dm.data = data
     dm.encoder = gmap.encoder or "xfeat"  # only built if the run is trained further
     dp = dm.dataparser
-    dp.orientation_method, dp.center_method, dp.auto_scale_poses, dp.scale_factor = "none", "none", False, 1.0
-    dp.load_3D_points = False
+    read_as_written(dp)
     dp.eval_mode = "interval"
     dp.eval_interval = max(n_images, 2)  # nearly every view for training, one held out
     model = cfg.pipeline.model
