@@ -11,6 +11,9 @@ Rows per pair:
   geometric  the same maps, FPFH route alone (no features used)
   lifted     the source as its plain .ply (features dropped): xfeat features lifted onto it from rendered
              views, as ns-siren-register does, then auto
+  ... + fine  the same with the fine stage after it (default: depth solver on dense flow; "fine (sfm)":
+             SIFT keypoints and pycolmap's structure from motion, the paper's route; "fine (SIFT)", "fine
+             (XFeat+LighterGlue)": those keypoints and matches, depth solver)
   open3d-classical-pipeline  Open3D on the Gaussian centres and colours (normalised by each map's extent)
 RE/TE/SE are scored against the ground truth between the runs' model frames (the data-frame Sim(3) of
 pair.json composed with each run's dataparser transform); TE over the source map's Gaussians, in % of the
@@ -35,8 +38,10 @@ from siren_ns.geometry import metrics  # noqa: E402
 from siren_ns.geometry.sh_rotation import sh_to_rgb  # noqa: E402
 from siren_ns.io import read_map  # noqa: E402
 from siren_ns.io.atomic import write_text_atomic  # noqa: E402
+from siren_ns.registration.fine import FineConfig  # noqa: E402
 from siren_ns.registration.frames import in_model_frames  # noqa: E402
 from siren_ns.registration.lift import LiftConfig, lift_features  # noqa: E402
+from siren_ns.registration.local_features import LocalFeatureConfig  # noqa: E402
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair  # noqa: E402
 
 OURS = {
@@ -50,6 +55,18 @@ OURS = {
 """'lifted': the source's plain .ply lifted, the target's baked features; 'both lifted': both maps' features
 dropped and lifted (what `ns-siren-register` does when any map of a run has none)."""
 
+_SIFT = LocalFeatureConfig(method="sift")
+FINE = {
+    "baked (auto) + fine": ("baked (auto)", FineConfig()),
+    "baked (auto) + fine (SIFT)": ("baked (auto)", FineConfig(features=_SIFT)),
+    "baked (auto) + fine (XFeat+LighterGlue)": ("baked (auto)", FineConfig(features=LocalFeatureConfig(method="xfeat"))),
+    "baked (auto) + fine (sfm)": ("baked (auto)", FineConfig(features=_SIFT, solver="sfm")),
+    "SIREN-NR + fine": ("SIREN-NR", FineConfig()),
+    "lifted (auto) + fine": ("lifted (auto)", FineConfig()),
+    "geometric + fine": ("geometric", FineConfig()),
+}
+"""Rows with the fine stage: (the coarse row they continue, the fine stage's settings)."""
+
 
 def _errors(T, T_true, source, target) -> dict:
     return metrics.registration_errors(T, T_true, source.means.double(), target.robust_extent())
@@ -60,23 +77,29 @@ def run_pair(path: Path, methods: tuple[str, ...] = (), open3d: bool = True) -> 
     source, target = read_map(pair.source_config), read_map(pair.target_config)
     T_true = in_model_frames(pair.T_target_source, source.extra, target.extra)
     rows = []
-    for name, cfg in OURS.items():
-        src, extra = source, {}
+    lifted: dict[str, tuple] = {}  # a lifted map and its lifting seconds, lifted once for all rows
+
+    def lift(name: str, gmap):
+        if name not in lifted:
+            t0 = time.perf_counter()
+            lifted[name] = (lift_features(gmap, dataclasses.replace(LiftConfig(), encoder=target.encoder)),
+                            time.perf_counter() - t0)
+        return lifted[name]
+
+    for name, (coarse_name, fine) in {**{n: (n, None) for n in OURS}, **FINE}.items():
+        cfg, src, tgt, extra = OURS[coarse_name], source, target, {}
         if methods and name not in methods:
             continue
-        tgt = target
         if "lifted" in name:
             if pair.source_plain_ply is None:
                 continue
-            t0 = time.perf_counter()
-            lift = dataclasses.replace(LiftConfig(), encoder=target.encoder)
-            src = lift_features(read_map(pair.source_plain_ply), lift)
+            src, extra["lift_seconds"] = lift("source", read_map(pair.source_plain_ply))
             if name.startswith("both"):
-                tgt = lift_features(target.without_features(), lift)
-            extra["lift_seconds"] = time.perf_counter() - t0
+                tgt, seconds = lift("target", target.without_features())
+                extra["lift_seconds"] += seconds
         t0 = time.perf_counter()
         try:
-            res = register_pair(src, tgt, cfg)
+            res = register_pair(src, tgt, cfg, fine=fine)
         except RegistrationError as e:
             rows.append({"pair": pair.root.name, "method": name, "error": str(e), **extra})
             print(json.dumps(rows[-1]), flush=True)
@@ -85,6 +108,8 @@ def run_pair(path: Path, methods: tuple[str, ...] = (), open3d: bool = True) -> 
                      "trusted": res.trusted, "route": res.route, "reason": res.reason,
                      "seconds": res.seconds, "wall_seconds": time.perf_counter() - t0,
                      "routes": {k: {"trusted": v["trusted"], "support": v["support"]} for k, v in res.routes.items()},
+                     **({"fine": {k: res.fine.get(k) for k in ("refined", "confirmed", "reason", "render_agreement")}}
+                        if res.fine else {}),
                      **extra})
         print(json.dumps({k: v for k, v in rows[-1].items() if k != "routes"}, default=str), flush=True)
     if not open3d:
@@ -125,7 +150,7 @@ def main() -> None:
     ap.add_argument("pairs", nargs="+", type=Path, help="pair folders (or pair.json files)")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--markdown", type=Path)
-    ap.add_argument("--methods", nargs="+", default=(), help=f"a subset of {list(OURS)} (default: all)")
+    ap.add_argument("--methods", nargs="+", default=(), help=f"a subset of {[*OURS, *FINE]} (default: all)")
     ap.add_argument("--no-open3d", action="store_true", help="leave out Open3D's classical pipeline")
     args = ap.parse_args()
     cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()

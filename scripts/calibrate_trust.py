@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from siren_ns.bench.pairs import SUITES, make_registration_pair
+from siren_ns.bench.pairs import SUITES, make_registration_pair, mirrored
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry import metrics
 from siren_ns.geometry.sim3 import Sim3
@@ -52,16 +52,6 @@ def perturbations(T: Sim3, centre: torch.Tensor, extent: float, g: torch.Generat
     for f in (1.02, 1.05, 1.2):
         out.append((f"scale{f}", Sim3(f, torch.eye(3, dtype=torch.float64), centre * (1 - f)) @ T))
     return out
-
-
-def mirrored(gmap: GaussianMap) -> GaussianMap:
-    """The map reflected through the plane x = its centre's x: another map, of the mirror image of the place."""
-    c = gmap.means.double().mean(0)
-    means = gmap.means.double().clone()
-    means[:, 0] = 2 * c[0] - means[:, 0]
-    q = gmap.quats.clone()  # M R M (M = diag(−1, 1, 1)) has the quaternion (w, x, −y, −z); SH colour left as is
-    q[:, 2], q[:, 3] = -q[:, 2], -q[:, 3]
-    return replace(gmap, means=means.to(gmap.means.dtype), quats=q, source=f"mirrored({gmap.source})")
 
 
 def signals(source, target, T, pairs, cfg: P.CoarseConfig, ext_t) -> dict:

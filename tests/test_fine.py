@@ -13,7 +13,7 @@ from siren_ns.bench.pairs import SUITES, make_registration_pair
 from siren_ns.geometry.metrics import rotation_error_deg, scale_error_pct, translation_error_pct
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration import fine as F
-from siren_ns.registration.local_features import LocalFeatureConfig, flow_matches
+from siren_ns.registration.local_features import LocalFeatureConfig, extract, flow_matches, match_keypoints
 from siren_ns.render.cameras import PinholeCameras, intrinsics, look_at
 
 
@@ -89,6 +89,28 @@ def test_flow_matches_recover_a_subpixel_shift():
     assert (np.linalg.norm(d - np.array(shift), axis=1) < 0.5).mean() > 0.9
 
 
+@pytest.mark.parametrize("method", ["sift", "xfeat"])
+def test_keypoint_matches_recover_an_integer_shift_in_pixel_centre_coordinates(method):
+    """A texture and the same texture cropped 16 px right and 8 px down: every match's displacement is that
+    offset (XFeat's keypoints are whole pixels of its 8x8-cell heatmap, so the offset is a multiple of 8 and
+    the size of 32, where the network sees the image as it is)."""
+    g = torch.Generator().manual_seed(3)
+    tex = torch.nn.functional.interpolate(torch.rand(1, 3, 50, 60, generator=g), (300, 360), mode="bicubic",
+                                          align_corners=False).clamp(0, 1)[0].permute(1, 2, 0)
+    H, W, off = 256, 320, np.array([16.0, 8.0])
+    a, b = tex[20:20 + H, 20:20 + W], tex[28:28 + H, 36:36 + W]
+    cfg = LocalFeatureConfig(method=method)
+    ka, kb = extract(a, cfg), extract(b, cfg)
+    assert ka[0].shape[1] == 2 and ka[1].shape[0] == len(ka[0])
+    assert np.allclose(np.linalg.norm(ka[1], axis=1), 1, atol=1e-4)
+    m = match_keypoints(ka, kb, (W, H), cfg)
+    assert len(m) > 100
+    err = np.linalg.norm(ka[0][m[:, 0]] - kb[0][m[:, 1]] - off, axis=1)
+    assert (err < 1.0).mean() > 0.9, np.median(err)
+    # pixel-centre convention: keypoints lie within the image, half a pixel in from the corner
+    assert ka[0].min() >= 0.5 - 1e-4 and (ka[0] <= np.array([W, H]) - 0.5 + 1e-4).all()
+
+
 @pytest.fixture(scope="module")
 def self_pair():
     """One generated map and itself moved by a known Sim(3): at the truth both render identically."""
@@ -113,11 +135,12 @@ def _errors(T, T_true, source, target):
                                                                       target.robust_extent()), scale_error_pct(T, T_true))
 
 
-@pytest.mark.parametrize("solver", ["depth", "photometric"])
-def test_fine_stage_brings_a_perturbed_transform_back(self_pair, solver):
+@pytest.mark.parametrize("solver,features", [("depth", "flow"), ("photometric", "flow"), ("depth", "xfeat")])
+def test_fine_stage_brings_a_perturbed_transform_back(self_pair, solver, features):
     source, target, T_true = self_pair
     start = _perturbed(source, target, T_true, 3.0, 0.02)
-    cfg = F.FineConfig(views=8, width=160, height=120, solver=solver, rounds=4)
+    cfg = F.FineConfig(views=8, width=160, height=120, solver=solver, rounds=4,
+                       features=LocalFeatureConfig(method=features))
     res = F.refine(source, target, start, cfg)
     re, te, se = _errors(res.T_target_source, T_true, source, target)
     assert res.refined and res.confirmed and res.render_agreement > 0.5

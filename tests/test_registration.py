@@ -9,8 +9,9 @@ import torch
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
-from siren_ns.bench.pairs import SUITES, make_registration_pair
+from siren_ns.bench.pairs import SUITES, make_registration_pair, mirrored
 from siren_ns.geometry.metrics import rotation_error_deg, scale_error_pct, translation_error_pct
+from siren_ns.geometry.quaternions import quat_to_rotmat
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration.closed_form import SIGNED_PERMUTATIONS, resolve_axis_labels, solve_sim3
 from siren_ns.registration.fuse import FuseConfig, fuse
@@ -200,6 +201,24 @@ def test_disjoint_maps_are_not_trusted():
     res = register_pair(pair.source, pair.target, CoarseConfig())
     assert not res.trusted
     assert "overlap" in res.reason or "local" in res.reason
+
+
+def test_mirrored_map_reflects_means_and_covariances():
+    gmap = _small("easy", 0).source
+    m = mirrored(gmap)
+    M = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
+    c = gmap.means.double().mean(0)
+    assert torch.allclose(m.means.double(), (gmap.means.double() - c) @ M + c, atol=1e-5)
+    R, R2 = quat_to_rotmat(gmap.quats.double()), quat_to_rotmat(m.quats.double())
+    assert torch.allclose(R2, M @ R @ M, atol=1e-6)
+    assert torch.linalg.det(R2).sub(1).abs().max() < 1e-6  # still proper rotations: M Σ M = (M R M) S² (M R M)ᵀ
+    assert torch.allclose(mirrored(m).means, gmap.means, atol=1e-5)
+
+
+def test_a_mirrored_source_is_not_trusted():
+    pair = _small("easy", 0)
+    res = register_pair(mirrored(pair.source), pair.target, CoarseConfig())
+    assert not res.trusted, res.reason
 
 
 def test_maps_without_features_are_refused_by_the_semantic_route():

@@ -134,3 +134,16 @@ def make_registration_pair(cfg: PairConfig = PairConfig()) -> RegistrationPair:
         T_target_source=T_target_scene @ T_source_scene.inverse(),
         source_in_overlap=band,
     )
+
+
+def mirrored(gmap: GaussianMap) -> GaussianMap:
+    """The map reflected through the plane x = its centre's x: a map of the mirror image of the place, which no
+    proper Sim(3) aligns with the original (a wrong input the trust decision must refuse). Each Gaussian's
+    rotation R becomes M R M (M = diag(−1, 1, 1)), whose quaternion is (w, x, −y, −z), so its covariance is
+    M Σ M; view-dependent colour is left as it is."""
+    c = gmap.means.double().mean(0)
+    means = gmap.means.double().clone()
+    means[:, 0] = 2 * c[0] - means[:, 0]
+    q = gmap.quats.clone()
+    q[:, 2], q[:, 3] = -q[:, 2], -q[:, 3]
+    return replace(gmap, means=means.to(gmap.means.dtype), quats=q, source=f"mirrored({gmap.source})")

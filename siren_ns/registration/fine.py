@@ -3,7 +3,7 @@ correspondences between the two renders of each pose, and the residual Sim(3) so
 
 The source is rendered moved by the current estimate T, so a perfect T makes both renders of a pose alike and
 every correspondence sits at one pixel; what is left is the residual D (moved source → target), and T ← D ∘ T.
-Correspondences come from dense optical flow (default) or SIFT (`local_features`). Solvers of D:
+Correspondences come from dense optical flow (default), SIFT or XFeat + LighterGlue (`local_features`). Solvers of D:
 - "depth" (default): each correspondence lifted to 3D in both maps by their depth renders, RANSAC's closed form
   on those pairs, then the symmetric reprojection error minimised (a point's depth error hardly moves its
   reprojection into the pose it was matched in, so this pins the rotation down far better than 3D distances);
@@ -30,7 +30,8 @@ from torch import Tensor
 
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
-from siren_ns.registration.local_features import LocalFeatureConfig, extract, flow_matches, mutual_ratio_matches
+from siren_ns.registration.local_features import (LocalFeatureConfig, extract, flow_matches, match_keypoints,
+                                                   mutual_ratio_matches)
 from siren_ns.registration.polish import PolishConfig, polish_icp
 from siren_ns.registration.ransac import RansacConfig, ransac_sim3
 from siren_ns.registration.verify import crop_to_box, in_box, overlap_views
@@ -533,11 +534,12 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
         raise ValueError("the 'sfm' fine solver needs SIFT features (--fine-stage.features.method sift)")
     t = time.perf_counter()
     kp_t = []
-    if cfg.features.method == "sift":
-        progress(f"fine stage: SIFT keypoints of {len(keep_idx)} target renders")
+    keypoints = cfg.features.method in ("sift", "xfeat")
+    if keypoints:
+        progress(f"fine stage: {cfg.features.method} keypoints of {len(keep_idx)} target renders")
         kp_t = [extract(t_render.rgb[c], cfg.features) for c in keep_idx]
     elif cfg.features.method != "flow":
-        raise ValueError(f"unknown local feature method {cfg.features.method!r}: expected 'flow' or 'sift'")
+        raise ValueError(f"unknown local feature method {cfg.features.method!r}: expected 'flow', 'sift' or 'xfeat'")
     seconds["features"] = time.perf_counter() - t
 
     g = torch.Generator().manual_seed(cfg.seed)
@@ -571,9 +573,10 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
                                         focus_centre, sigma, cfg.min_alpha, cfg.max_depth_step)
             stats["inliers"] = stats["pixels"]
             seconds["solve"] = seconds.get("solve", 0.0) + time.perf_counter() - t
-        elif cfg.features.method == "sift":
+        elif keypoints:
             kp_s = [extract(s_render.rgb[c], cfg.features) for c in keep_idx]
-            m_idx = [mutual_ratio_matches(a[1], b[1], cfg.features.ratio) for a, b in zip(kp_t, kp_s)]
+            size = (cfg.width, cfg.height)
+            m_idx = [match_keypoints(a, b, size, cfg.features) for a, b in zip(kp_t, kp_s)]
             matches = [(a[0][m[:, 0]], b[0][m[:, 1]]) for a, b, m in zip(kp_t, kp_s, m_idx)]
             info["keypoints"] = int(sum(len(a[0]) for a in kp_s))
         else:
