@@ -501,7 +501,7 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
     progress(f"fine stage: rendering both maps at {len(cams)} poses")
     t = time.perf_counter()
     t_render = render(tgt)
-    s_render = render_source(T_coarse)
+    s_render = coarse_render = render_source(T_coarse)
     seconds["render"] = time.perf_counter() - t
 
     # Pose filter: both maps draw enough of the view, and their renders look alike.
@@ -634,7 +634,9 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
             best_gcost = geometric_cost(best_T)
         stop += ", polished by ICP" if pr.accepted else ", ICP polish not kept"
     refined = best_T is not T_coarse
-    if best_T is not rendered:
+    if best_T is T_coarse:
+        s_render = coarse_render
+    elif best_T is not rendered:
         s_render = render_source(best_T)
     progress("fine stage: checking that both maps' renders agree")
     agreement = render_agreement(t_render, s_render, keep_idx, cfg.features)

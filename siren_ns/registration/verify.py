@@ -55,10 +55,11 @@ class VerifyConfig:
     min_thickness: float = 0.05
     """The agreeing correspondences must not all lie on one plane: their spread across their flattest
     direction (2–98 % range) must be at least this fraction of the target's extent. A plane leaves rotations
-    about its normal and shifts along it undetermined. Measured: correct results 0.12–0.19 (generated suites,
-    plain and not, the real fox pairs); wrong results that passed every other check 0.0008 (a disjoint pair slid
-    along its floor) and 0.026–0.029 (a hard-suite plain pair turned 180° about its floor's normal, depth
-    agreement 0.80–0.84)."""
+    about its normal and shifts along it undetermined. Measured: correct results 0.097–0.19 (generated suites,
+    plain and not, the real fox pairs: held-out 0.097, split 0.14); wrong results that passed every other check
+    0.0008 (a disjoint pair slid along its floor), 0.026–0.029 (a hard-suite plain pair turned 180° about its
+    floor's normal, depth agreement 0.80–0.84) and 0.014–0.017 (a fox map against the other's mirror image: its
+    support lies on the scene's plane of symmetry; depth agreement 0.46–0.54)."""
     min_agreement: float = 0.3
     """A result is trusted only if at least this fraction of the pixels drawn by both maps agree in depth.
     Measured (scripts/calibrate_trust.py): correct results 0.43 on the real fox pair (maps trained 400 CPU
