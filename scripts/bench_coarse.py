@@ -46,6 +46,7 @@ from siren_ns.bench.pairs import SUITES, make_registration_pair
 from siren_ns.geometry import metrics
 from siren_ns.geometry.sh_rotation import sh_to_rgb
 from siren_ns.io.atomic import write_text_atomic
+from siren_ns.registration.fine import FineConfig
 from siren_ns.registration.pipeline import CoarseConfig, register_pair
 from siren_ns.registration.polish import PolishConfig
 
@@ -58,7 +59,10 @@ OURS: dict[str, CoarseConfig] = {
     "SIREN-R+polish+cov": CoarseConfig(route="semantic", method="r", covariance_weight=1.0),
     "geometric": CoarseConfig(route="geometric"),
     "auto (default)": CoarseConfig(),
+    "auto + fine (ns-siren-register)": CoarseConfig(),
 }
+WITH_FINE = {"auto + fine (ns-siren-register)"}
+"""Methods run with the fine stage after the coarse one (its defaults): what `ns-siren-register` does."""
 REFUSAL_METHOD = "auto (default)"
 PLAIN = "-plain"
 # The Open3D method names, kept here as plain strings so that `--help` works without importing open3d.
@@ -142,7 +146,7 @@ def run_ours(name: str, pair, seed: int) -> dict:
     cfg = dataclasses.replace(OURS[name], seed=seed)
     t0 = time.perf_counter()
     try:
-        res = register_pair(pair.source, pair.target, cfg)
+        res = register_pair(pair.source, pair.target, cfg, fine=FineConfig() if name in WITH_FINE else None)
     except Exception as exc:  # noqa: BLE001 - a benchmark records every failure and goes on
         row = failed_row(f"{type(exc).__name__}: {exc}", time.perf_counter() - t0)
         row.update(trusted=False, reason=row["error"])
