@@ -16,6 +16,7 @@ from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration.closed_form import SIGNED_PERMUTATIONS, resolve_axis_labels, solve_sim3
 from siren_ns.registration.fuse import FuseConfig, fuse
 from siren_ns.registration.match import MatchConfig, match
+from siren_ns.registration import pipeline as P
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair
 from siren_ns.registration.ransac import RansacConfig, ransac_sim3
 from siren_ns.registration.similarity import mutual_top_k
@@ -134,6 +135,41 @@ def test_ransac_recovers_with_90_percent_outliers_and_a_structured_decoy():
     count_true = ((T_true.apply(p) - q).norm(dim=-1) < 0.01 * ext_t).sum()
     count_decoy = ((T_decoy.apply(p) - q).norm(dim=-1) < 0.01 * ext_t).sum()
     assert count_decoy > 2 * count_true
+
+
+def _symmetric_pairs(share_second: float, g: torch.Generator):
+    """Pairs over a spread-out slab: a share explained by T, the rest by T after a 180° turn about the slab's
+    normal through its centre (what a floor-symmetric scene's correspondences do), 20 % random."""
+    n = 3000
+    T = Sim3.random(g, scale_range=(0.5, 2.0), max_translation=10.0)
+    p = torch.rand(n, 3, generator=g, dtype=torch.float64) * torch.tensor([4.0, 4.0, 1.0], dtype=torch.float64)
+    turn = Sim3(1.0, torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64)),
+                torch.tensor([4.0, 4.0, 0.0], dtype=torch.float64))
+    kind = torch.rand(n, generator=g)
+    q = T.apply(p)
+    second = (kind >= 0.8 * (1 - share_second)) & (kind < 0.8)
+    q[second] = (T @ turn).apply(p[second])
+    q[kind >= 0.8] = q[torch.randint(0, n, (int((kind >= 0.8).sum()),), generator=g)]
+    ext_t, ext_s = (q.amax(0) - q.amin(0)).norm().item(), (p.amax(0) - p.amin(0)).norm().item()
+    return p, q, T, ext_s, ext_t
+
+
+@pytest.mark.parametrize("share_second,ambiguous", [(0.0, False), (0.4, True)])
+def test_ransac_reports_a_distinct_runner_up(share_second, ambiguous):
+    g = torch.Generator().manual_seed(11)
+    p, q, T, ext_s, ext_t = _symmetric_pairs(share_second, g)
+    res = ransac_sim3(p, q, torch.ones(len(p), dtype=torch.float64), ext_s, ext_t, RansacConfig(inlier_threshold=0.01), g)
+    assert rotation_error_deg(res.T_target_source.R, T.R) < 1e-3
+    ratio = res.runner_up_coverage / res.coverage
+    if ambiguous:  # 40 % of the structured pairs back the turned transform: about 0.67 of the winner's support
+        assert 0.4 < ratio < 0.9 and abs(res.runner_up_angle_deg - 180) < 1, (ratio, res.runner_up_angle_deg)
+        stats = {"inlier_fraction": 0.5, "coverage_voxels": res.coverage, "coverage_fraction": 0.5,
+                 "ransac_coverage": res.coverage, "runner_up_coverage": res.runner_up_coverage,
+                 "runner_up_angle_deg": res.runner_up_angle_deg}
+        trusted, reason = P._support_verdict(stats, CoarseConfig())
+        assert not trusted and "nearly as well" in reason
+    else:
+        assert ratio < 0.1, ratio
 
 
 def test_ransac_is_reproducible():

@@ -92,10 +92,11 @@ class FineConfig:
     geometric_distance: float = 0.01
     """Scale of the geometric cost (`polish.alignment_cost`: truncated squared distances of the overlap's source
     centres to the nearest target centre), as a fraction of the target's extent."""
-    min_render_agreement: float = 0.05
+    min_render_agreement: float = 0.025
     """The fine stage confirms a result only if at least this fraction of the overlap's pixels agree
-    (`render_agreement`). Measured: the real fox pair 0.17 at the coarse result (0.17–0.23 after refinement),
-    the generated hard suite 0.09; the fox pair rotated by 10° 0.011, shifted by 5 % of its extent 0.000."""
+    (`render_agreement`). Measured: correct results on the real fox pairs 0.17–0.19 (0.17–0.23 after
+    refinement), on the generated hard suite 0.04–0.10 (geometric route, hard-4 and hard-plain-4: 0.04); the
+    fox pair rotated by 10° 0.011, shifted by 5 % of its extent 0.000."""
     polish: PolishConfig = field(default_factory=PolishConfig)
     """Scaled ICP on the Gaussian centres, started from a refined transform."""
     rounds: int = 2

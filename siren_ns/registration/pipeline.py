@@ -66,6 +66,14 @@ class CoarseConfig:
     matched target points occupy: support from one place (a repeated object) is not trusted."""
     min_coverage: int = 20
     """...and at least this many voxels."""
+    max_runner_up_ratio: float = 0.4
+    """RANSAC's best hypothesis rotated far from the result (`ransac.distinct_deg`), refitted, must cover less
+    than this fraction of the voxels the result's refit covers: where another rotation explains the
+    correspondences nearly as well (a symmetric or repetitive scene), the two cannot be told apart and neither
+    is trusted. Measured: 0 for every trusted correct result (generated easy and hard suites, seeds 0–3; both
+    real fox pairs: no distinct hypothesis survives its refit); 0.56 for a hard-suite plain pair whose lifted
+    features gave a 180° turn about the floor's normal that passed every other check (its runner-up was the
+    truth); 0.70–0.94 for the geometric route's results on real and hard pairs."""
     seed: int = 0
     """Seed of every random choice (subsets, partner sampling, RANSAC)."""
 
@@ -204,6 +212,8 @@ def _solve(pairs: _Correspondences, ext_s: float, ext_t: float, cfg: CoarseConfi
             return None, None, stats
         T, inl = rr.T_target_source, rr.inliers
         stats["hypotheses"] = rr.hypotheses
+        stats["ransac_coverage"], stats["runner_up_coverage"] = rr.coverage, rr.runner_up_coverage
+        stats["runner_up_angle_deg"] = rr.runner_up_angle_deg
     else:
         s, R, t = solve_sim3(p[None], q[None], w[None])
         if not (torch.isfinite(s).all() and s[0] > 0):
@@ -227,6 +237,11 @@ def _support_verdict(stats: dict, cfg: CoarseConfig) -> tuple[bool, str]:
         return False, (f"the agreeing correspondences cover {cov} voxels, {cov_frac:.0%} of those matched (at least "
                        f"{cfg.min_coverage} and {cfg.min_coverage_fraction:.0%} needed): the support is too local "
                        f"to trust (a repeated object?)")
+    runner, won = stats.get("runner_up_coverage", 0), stats.get("ransac_coverage", 0)
+    if won and runner >= cfg.max_runner_up_ratio * won:
+        return False, (f"a transform rotated {stats['runner_up_angle_deg']:.0f}° from the result is nearly as well "
+                       f"supported ({runner} voxels against {won}; at most {cfg.max_runner_up_ratio:.0%} allowed): the "
+                       f"scene is symmetric or repetitive and the correspondences cannot tell the two apart")
     return True, "support above the thresholds"
 
 

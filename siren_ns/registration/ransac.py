@@ -46,6 +46,9 @@ class RansacConfig:
     """The best hypotheses refitted on their inliers before the winner is chosen (local optimisation)."""
     refit_iterations: int = 3
     """Refit rounds: solve on the inliers, recount them."""
+    distinct_deg: float = 20.0
+    """A hypothesis rotated by more than this from the winner explains the pairs differently: the best-covered
+    one is the runner-up, whose coverage says how ambiguous the winner is (a symmetric or repetitive scene)."""
 
 
 @dataclass
@@ -59,6 +62,11 @@ class RansacResult:
     """`coverage` over the voxels occupied by all matched target points."""
     hypotheses: int
     """Minimal sets solved."""
+    runner_up_coverage: int = 0
+    """Coverage (refitted, all pairs) of the best-covered hypothesis rotated by more than `distinct_deg` from
+    the winner; 0 when no such hypothesis was drawn."""
+    runner_up_angle_deg: float = float("nan")
+    """Its rotation away from the winner."""
 
 
 def _voxel_ids(q: Tensor, voxel: float) -> Tensor:
@@ -115,6 +123,12 @@ def _sample_triplets(p: Tensor, q: Tensor, w: Tensor, n: int, cfg: RansacConfig,
     return idx[ok]
 
 
+def _angles_deg(R0: Tensor, R: Tensor) -> Tensor:
+    """Rotation angles between R0 [3, 3] and each of R [B, 3, 3] -> [B] degrees."""
+    cos = ((torch.einsum("ij,bij->b", R0.to(R.dtype), R) - 1) / 2).clamp(-1, 1)
+    return torch.rad2deg(torch.acos(cos))
+
+
 def _refit(s, R, t, p, q, w, thr, iterations):
     for _ in range(iterations):
         inl = _residuals(s[None], R[None], t[None], p, q)[0] < thr
@@ -146,6 +160,7 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
     vid = torch.unique(vid_all[score_idx], return_inverse=True)[1]
     n_vox = int(vid.max()) + 1
     best = []  # (coverage, inlier fraction, s, R, t)
+    pool_cov, pool_R, pool_s, pool_t = [], [], [], []  # runner-up candidates
     solved, attempts, needed = 0, 0, cfg.max_hypotheses
     while solved < min(needed, cfg.max_hypotheses) and attempts < 50:
         attempts += 1
@@ -165,6 +180,12 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
         top = torch.topk(cov, min(cfg.refit_top, len(cov))).indices
         best.extend((float(cov[k]), float(frac[k]), s[k], R[k], t[k]) for k in top)
         best = sorted(best, key=lambda x: -x[0])[: cfg.refit_top]
+        # Runner-up candidates: the batch's best-covered hypothesis rotated far from the best so far (the best
+        # modes outnumber the others, so a plain top-k would hold only the winner's neighbours).
+        far = _angles_deg(best[0][3], R) > cfg.distinct_deg
+        if far.any():
+            k = int(torch.where(far, cov, torch.full_like(cov, -1)).argmax())
+            pool_cov.append(cov[k:k + 1]), pool_R.append(R[k:k + 1]), pool_s.append(s[k:k + 1]), pool_t.append(t[k:k + 1])
         eps = max(b[1] for b in best)
         if eps > 0:
             needed = max(cfg.min_hypotheses,
@@ -177,6 +198,17 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
         s, R, t, inl = _refit(s.double(), R.double(), t.double(), p64, q64, w64, thr, cfg.refit_iterations)
         results.append((int(_coverage(inl[None], vid_all, n_vox_all)[0]), float(w[inl].sum()), s, R, t, inl))
     cov, _, s, R, t, inl = max(results, key=lambda r: (r[0], r[1]))
+    runner_cov, runner_angle = 0, float("nan")
+    if pool_cov:
+        pc, pR = torch.cat(pool_cov), torch.cat(pool_R)
+        distinct = _angles_deg(R.float(), pR) > cfg.distinct_deg
+        if distinct.any():
+            k = int(torch.where(distinct, pc, torch.full_like(pc, -1)).argmax())
+            _, rR, _, rinl = _refit(torch.cat(pool_s)[k].double(), pR[k].double(), torch.cat(pool_t)[k].double(),
+                                    p64, q64, w64, thr, cfg.refit_iterations)
+            runner_angle = float(_angles_deg(R, rR[None])[0])
+            if runner_angle > cfg.distinct_deg:  # the refit may fall back into the winner's basin
+                runner_cov = int(_coverage(rinl[None], vid_all, n_vox_all)[0])
     # back from centred coordinates: q = s R (p - c_p) + t + c_q
     T = Sim3(float(s), R, t + c_q - float(s) * R @ c_p)
-    return RansacResult(T, inl, cov, cov / n_vox_all, solved)
+    return RansacResult(T, inl, cov, cov / n_vox_all, solved, runner_cov, runner_angle)
