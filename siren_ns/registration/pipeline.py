@@ -70,10 +70,13 @@ class CoarseConfig:
     """RANSAC's best hypothesis rotated far from the result (`ransac.distinct_deg`), refitted, must cover less
     than this fraction of the voxels the result's refit covers: where another rotation explains the
     correspondences nearly as well (a symmetric or repetitive scene), the two cannot be told apart and neither
-    is trusted. Measured: 0 for every trusted correct result (generated easy and hard suites, seeds 0–3; both
-    real fox pairs: no distinct hypothesis survives its refit); 0.56 for a hard-suite plain pair whose lifted
-    features gave a 180° turn about the floor's normal that passed every other check (its runner-up was the
-    truth); 0.70–0.94 for the geometric route's results on real and hard pairs."""
+    is trusted. Measured: 0 for the semantic route's correct results on baked features (generated easy and
+    hard suites, seeds 0–3; both real fox pairs: no distinct hypothesis survives its refit); 0.48–0.65 for
+    hard-suite plain pairs whose lifted features gave 180° turns about the floor's normal that passed every
+    other check (their runner-up was the truth), 0.82 for a disjoint plain pair's; but also 0.51–0.55 for
+    correct results of lifted features on two such pairs, whose own 180° turn is nearly as well supported
+    (the geometric route's results, runner-up 0, are trusted there); 0.70–0.94 for the geometric route's
+    wrong results on real and hard pairs."""
     seed: int = 0
     """Seed of every random choice (subsets, partner sampling, RANSAC)."""
 
