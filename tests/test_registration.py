@@ -163,13 +163,15 @@ def test_ransac_reports_a_distinct_runner_up(share_second, ambiguous):
     ratio = res.runner_up_coverage / res.coverage
     if ambiguous:  # 40 % of the structured pairs back the turned transform: about 0.67 of the winner's support
         assert 0.4 < ratio < 0.9 and abs(res.runner_up_angle_deg - 180) < 1, (ratio, res.runner_up_angle_deg)
+        turned = T.R @ torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))
+        assert rotation_error_deg(res.runner_up.R, turned) < 1e-3 and abs(res.runner_up.s / T.s - 1) < 1e-4
         stats = {"inlier_fraction": 0.5, "coverage_voxels": res.coverage, "coverage_fraction": 0.5,
                  "ransac_coverage": res.coverage, "runner_up_coverage": res.runner_up_coverage,
                  "runner_up_angle_deg": res.runner_up_angle_deg}
         trusted, reason = P._support_verdict(stats, CoarseConfig())
         assert not trusted and "nearly as well" in reason
     else:
-        assert ratio < 0.1, ratio
+        assert ratio < 0.1 and (res.runner_up is None) == (res.runner_up_coverage == 0), ratio
 
 
 def test_ransac_is_reproducible():

@@ -73,7 +73,7 @@ class CoarseConfig:
     is trusted. Measured: 0 for the semantic route's correct results on baked features (generated easy and
     hard suites, seeds 0–3; both real fox pairs: no distinct hypothesis survives its refit); 0.48–0.65 for
     hard-suite plain pairs whose lifted features gave 180° turns about the floor's normal that passed every
-    other check (their runner-up was the truth), 0.82 for a disjoint plain pair's; but also 0.51–0.55 for
+    other check (their runner-ups: other half-turns), 0.82 for a disjoint plain pair's; but also 0.51–0.55 for
     correct results of lifted features on two such pairs, whose own 180° turn is nearly as well supported
     (the geometric route's results, runner-up 0, are trusted there); 0.70–0.94 for the geometric route's
     wrong results on real and hard pairs."""

@@ -67,6 +67,8 @@ class RansacResult:
     the winner; 0 when no such hypothesis was drawn."""
     runner_up_angle_deg: float = float("nan")
     """Its rotation away from the winner."""
+    runner_up: Sim3 | None = None
+    """Its refitted transform (None when `runner_up_coverage` is 0)."""
 
 
 def _voxel_ids(q: Tensor, voxel: float) -> Tensor:
@@ -198,17 +200,18 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
         s, R, t, inl = _refit(s.double(), R.double(), t.double(), p64, q64, w64, thr, cfg.refit_iterations)
         results.append((int(_coverage(inl[None], vid_all, n_vox_all)[0]), float(w[inl].sum()), s, R, t, inl))
     cov, _, s, R, t, inl = max(results, key=lambda r: (r[0], r[1]))
-    runner_cov, runner_angle = 0, float("nan")
+    runner_cov, runner_angle, runner = 0, float("nan"), None
     if pool_cov:
         pc, pR = torch.cat(pool_cov), torch.cat(pool_R)
         distinct = _angles_deg(R.float(), pR) > cfg.distinct_deg
         if distinct.any():
             k = int(torch.where(distinct, pc, torch.full_like(pc, -1)).argmax())
-            _, rR, _, rinl = _refit(torch.cat(pool_s)[k].double(), pR[k].double(), torch.cat(pool_t)[k].double(),
-                                    p64, q64, w64, thr, cfg.refit_iterations)
+            rs, rR, rt, rinl = _refit(torch.cat(pool_s)[k].double(), pR[k].double(), torch.cat(pool_t)[k].double(),
+                                      p64, q64, w64, thr, cfg.refit_iterations)
             runner_angle = float(_angles_deg(R, rR[None])[0])
             if runner_angle > cfg.distinct_deg:  # the refit may fall back into the winner's basin
                 runner_cov = int(_coverage(rinl[None], vid_all, n_vox_all)[0])
+                runner = Sim3(float(rs), rR, rt + c_q - float(rs) * rR @ c_p)
     # back from centred coordinates: q = s R (p - c_p) + t + c_q
     T = Sim3(float(s), R, t + c_q - float(s) * R @ c_p)
-    return RansacResult(T, inl, cov, cov / n_vox_all, solved, runner_cov, runner_angle)
+    return RansacResult(T, inl, cov, cov / n_vox_all, solved, runner_cov, runner_angle, runner)
