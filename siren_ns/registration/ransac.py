@@ -162,7 +162,7 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
     vid = torch.unique(vid_all[score_idx], return_inverse=True)[1]
     n_vox = int(vid.max()) + 1
     best = []  # (coverage, inlier fraction, s, R, t)
-    pool_cov, pool_R, pool_s, pool_t = [], [], [], []  # runner-up candidates
+    pool = []  # runner-up candidates: (coverage on the scored pairs, s, R, t)
     solved, attempts, needed = 0, 0, cfg.max_hypotheses
     while solved < min(needed, cfg.max_hypotheses) and attempts < 50:
         attempts += 1
@@ -187,7 +187,7 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
         far = _angles_deg(best[0][3], R) > cfg.distinct_deg
         if far.any():
             k = int(torch.where(far, cov, torch.full_like(cov, -1)).argmax())
-            pool_cov.append(cov[k:k + 1]), pool_R.append(R[k:k + 1]), pool_s.append(s[k:k + 1]), pool_t.append(t[k:k + 1])
+            pool.append((float(cov[k]), s[k], R[k], t[k]))
         eps = max(b[1] for b in best)
         if eps > 0:
             needed = max(cfg.min_hypotheses,
@@ -201,17 +201,14 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
         results.append((int(_coverage(inl[None], vid_all, n_vox_all)[0]), float(w[inl].sum()), s, R, t, inl))
     cov, _, s, R, t, inl = max(results, key=lambda r: (r[0], r[1]))
     runner_cov, runner_angle, runner = 0, float("nan"), None
-    if pool_cov:
-        pc, pR = torch.cat(pool_cov), torch.cat(pool_R)
-        distinct = _angles_deg(R.float(), pR) > cfg.distinct_deg
-        if distinct.any():
-            k = int(torch.where(distinct, pc, torch.full_like(pc, -1)).argmax())
-            rs, rR, rt, rinl = _refit(torch.cat(pool_s)[k].double(), pR[k].double(), torch.cat(pool_t)[k].double(),
-                                      p64, q64, w64, thr, cfg.refit_iterations)
-            runner_angle = float(_angles_deg(R, rR[None])[0])
-            if runner_angle > cfg.distinct_deg:  # the refit may fall back into the winner's basin
-                runner_cov = int(_coverage(rinl[None], vid_all, n_vox_all)[0])
-                runner = Sim3(float(rs), rR, rt + c_q - float(rs) * rR @ c_p)
+    distinct = [c for c in pool if float(_angles_deg(R.float(), c[2][None])[0]) > cfg.distinct_deg]
+    if distinct:
+        _, rs, rR, rt = max(distinct, key=lambda c: c[0])
+        rs, rR, rt, rinl = _refit(rs.double(), rR.double(), rt.double(), p64, q64, w64, thr, cfg.refit_iterations)
+        runner_angle = float(_angles_deg(R, rR[None])[0])
+        if runner_angle > cfg.distinct_deg:  # the refit may fall back into the winner's basin
+            runner_cov = int(_coverage(rinl[None], vid_all, n_vox_all)[0])
+            runner = Sim3(float(rs), rR, rt + c_q - float(rs) * rR @ c_p)
     # back from centred coordinates: q = s R (p - c_p) + t + c_q
     T = Sim3(float(s), R, t + c_q - float(s) * R @ c_p)
     return RansacResult(T, inl, cov, cov / n_vox_all, solved, runner_cov, runner_angle, runner)
