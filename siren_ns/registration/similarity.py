@@ -1,7 +1,7 @@
 """Feature-space similarity between two maps' Gaussians, in chunks: never an N×M matrix in memory.
 
-In 64–512 dimensions a KD-tree does not beat brute force, so this is one pass of chunked matrix products
-that yields the k best partners in both directions at once.
+In 64–512 dimensions a KD-tree does not beat brute force, so this is chunked matrix products that yield the k
+best partners in each direction.
 """
 
 from __future__ import annotations
@@ -31,25 +31,24 @@ def normalise_features(source: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
     return torch.nn.functional.normalize(s - mean, dim=-1), torch.nn.functional.normalize(t - mean, dim=-1)
 
 
-def mutual_top_k(a: Tensor, b: Tensor, k: int, chunk: int = 2048) -> tuple[TopK, TopK]:
-    """The k most similar rows of b for each row of a, and of a for each row of b, in one pass.
+def _top_k_rows(a: Tensor, b: Tensor, k: int, chunk: int) -> TopK:
+    sims, idx = [], []
+    for i in range(0, len(a), chunk):
+        v, j = torch.topk(a[i:i + chunk] @ b.T, k, dim=1)
+        sims.append(v)
+        idx.append(j)
+    return TopK(torch.cat(sims), torch.cat(idx))
 
+
+def mutual_top_k(a: Tensor, b: Tensor, k: int, chunk: int = 2048) -> tuple[TopK, TopK]:
+    """The k most similar rows of b for each row of a, and of a for each row of b.
+
+    One chunked pass per direction: a top-k along contiguous rows, twice, is faster on the CPU than one pass
+    whose second top-k runs down the chunk's columns, though it computes every similarity twice (25k×27k
+    64-d features, k = 16, 2 cores, best of 3 interleaved runs: 7.5 s against 9.6 s).
     a: [N, D], b: [M, D] unit -> (a→b [N, k], b→a [M, k])
     """
-    ka, kb = min(k, len(b)), min(k, len(a))
-    a_sims, a_idx = [], []
-    b_sims = torch.full((kb, len(b)), -2.0)
-    b_idx = torch.zeros((kb, len(b)), dtype=torch.long)
-    for i in range(0, len(a), chunk):
-        sims = a[i:i + chunk] @ b.T
-        v, j = torch.topk(sims, ka, dim=1)
-        a_sims.append(v)
-        a_idx.append(j)
-        vc, jc = torch.topk(sims, min(kb, sims.shape[0]), dim=0)
-        both_v, both_j = torch.cat((b_sims, vc)), torch.cat((b_idx, jc + i))
-        top = torch.topk(both_v, kb, dim=0).indices
-        b_sims, b_idx = torch.gather(both_v, 0, top), torch.gather(both_j, 0, top)
-    return TopK(torch.cat(a_sims), torch.cat(a_idx)), TopK(b_sims.T.contiguous(), b_idx.T.contiguous())
+    return _top_k_rows(a, b, min(k, len(b)), chunk), _top_k_rows(b, a, min(k, len(a)), chunk)
 
 
 def crowd(a: Tensor, b_sample: Tensor, best: Tensor, margin: float, chunk: int = 4096) -> Tensor:
