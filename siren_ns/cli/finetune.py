@@ -35,6 +35,7 @@ from siren_ns.io import MapReadError, read_map
 from siren_ns.io.fused_record import FusedRecord, read_fused_record, write_fused_record
 from siren_ns.io.nerfstudio_run import newest_checkpoint, read_run_config
 from siren_ns.method.run_format import METHOD_NAME
+
 PRUNED_START = "pruned-start.ckpt"
 """With --prune: the pruned copy of the fused checkpoint that training starts from, in the new run's folder."""
 

@@ -201,7 +201,10 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
         results.append((int(_coverage(inl[None], vid_all, n_vox_all)[0]), float(w[inl].sum()), s, R, t, inl))
     cov, _, s, R, t, inl = max(results, key=lambda r: (r[0], r[1]))
     runner_cov, runner_angle, runner = 0, float("nan"), None
-    distinct = [c for c in pool if float(_angles_deg(R.float(), c[2][None])[0]) > cfg.distinct_deg]
+    distinct = []
+    if pool:
+        angles = _angles_deg(R, torch.stack([c[2] for c in pool]))
+        distinct = [c for c, a in zip(pool, angles) if a > cfg.distinct_deg]
     if distinct:
         _, rs, rR, rt = max(distinct, key=lambda c: c[0])
         rs, rR, rt, rinl = _refit(rs.double(), rR.double(), rt.double(), p64, q64, w64, thr, cfg.refit_iterations)
