@@ -446,3 +446,40 @@ def test_squared_residuals_match_the_direct_form():
     thr2 = float(direct.median())
     flipped = (fast < thr2) != (direct < thr2)
     assert ((direct - thr2).abs()[flipped] < 2e-5 * float(direct.max())).all()
+
+
+def _turned_decoy(pair, g):
+    """The source's features overwritten, where the source turned 180° about its floor's normal lands on target
+    Gaussians, by those Gaussians' features: the semantic matches then back the half-turn (what lifted features
+    on a checkered floor do), while the geometry still says the truth. -> (decoy source, T_wrong)"""
+    from scipy.spatial import cKDTree
+
+    from siren_ns.registration.verify import dominant_plane
+
+    src = pair.source
+    x = src.means.double()
+    plane = dominant_plane(src.means, 0.01 * src.robust_extent(), 0.2)
+    n = plane[:3].double()
+    overlap_centre = x[pair.source_in_overlap].mean(0)
+    R_turn = 2 * torch.outer(n, n) - torch.eye(3, dtype=torch.float64)  # 180° about n
+    turn = Sim3(1.0, R_turn, overlap_centre - R_turn @ overlap_centre)
+    T_wrong = pair.T_target_source @ turn
+    dist, j = cKDTree(pair.target.means.double().numpy()).query(T_wrong.apply(x).numpy())
+    hit = torch.from_numpy(dist < 0.01 * pair.target.robust_extent())
+    feats = src.features.clone()
+    j = torch.from_numpy(j)[hit]
+    feats[hit] = (pair.target.features[j].float() + 0.05 * torch.randn(len(j), feats.shape[1], generator=g)).to(feats.dtype)
+    return dataclasses.replace(src, features=feats), T_wrong
+
+
+def test_a_half_turn_backed_by_the_features_loses_the_contest_to_the_geometry():
+    pair = _small("hard", 1)
+    decoy, T_wrong = _turned_decoy(pair, torch.Generator().manual_seed(3))
+    res = register_pair(decoy, pair.target, CoarseConfig())
+    sem = Sim3.from_dict(res.routes["semantic"]["T_target_source"])
+    assert rotation_error_deg(sem.R, T_wrong.R) < 5, "the decoy must lead the semantic route to the half-turn"
+    re, te, se = _errors(res, pair)
+    assert res.trusted and re < 2.0 and te < 1.0, (res.reason, re, te)  # the geometric route's coarse accuracy
+    assert res.support["contest_winner"] == "geometric", res.support.get("contest")
+    agreements = {c["label"]: c["depth_agreement"] for c in res.support["contest"]}
+    assert agreements["geometric"] >= agreements["semantic"] + CoarseConfig().contest.margin, agreements

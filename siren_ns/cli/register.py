@@ -26,6 +26,7 @@ from siren_ns.io.fused_record import FusedRecord, Submap, write_fused_record
 from siren_ns.method.run_format import write_nerfstudio_run
 from siren_ns.registration.frames import in_data_frames
 from siren_ns.registration.fuse import FuseConfig, fuse
+from siren_ns.registration.contest import describe
 from siren_ns.registration.fine import FineConfig
 from siren_ns.registration.lift import LiftConfig, lift_features
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair, unusable_reason
@@ -222,6 +223,8 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
             if sup.get("depth_pixels"):
                 line += f", depth agreement {sup['depth_agreement']:.0%} of {sup['depth_pixels']:,} pixels"
             console.print(line + ("" if r["trusted"] else f" ({r['reason']})"))
+        if res.support.get("contest"):
+            console.print(f"  {describe(res.support['contest'])}")
         if res.fine:
             f = res.fine
             console.print(f"  fine stage: {'refined' if f['refined'] else 'coarse kept'}, "

@@ -14,6 +14,7 @@ from torch import Tensor
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration.closed_form import covariance_factors, resolve_axis_labels, solve_sim3
+from siren_ns.registration.contest import Candidate, ContestConfig, decide, rotation_angle_deg, same_pose, valid
 from siren_ns.registration.extract import ExtractConfig, prefilter, select_gaussians
 from siren_ns.registration.geometric import GeometricConfig, describe
 from siren_ns.registration.match import MatchConfig, fpfh_descriptors, match
@@ -58,6 +59,8 @@ class CoarseConfig:
     """Scaled ICP on the Gaussian centres after the coarse solve."""
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     """The check that does not depend on the matches: depth agreement of both maps rendered from shared views."""
+    contest: ContestConfig = field(default_factory=ContestConfig)
+    """Distinct candidates (the routes' results, competitive runner-ups) decided between by depth agreement."""
     min_inlier_fraction: float = 0.05
     """Fewer correspondences agreeing with the result than this fraction: not trusted (do the maps overlap?).
     FPFH correspondences of a correct result agree 8–12 % of the time on the generated suites."""
@@ -93,6 +96,9 @@ class RouteResult:
     counts: dict = field(default_factory=dict)
     support: dict = field(default_factory=dict)
     seconds: float = 0.0
+    runner_up: Sim3 | None = None
+    """RANSAC's best hypothesis far from the result, when it covers at least `max_runner_up_ratio` of what the
+    result covers (unpolished)."""
 
     def summary(self) -> dict:
         return {"trusted": self.trusted, "reason": self.reason, "counts": self.counts, "support": self.support,
@@ -206,21 +212,24 @@ def _valid(T: Sim3) -> bool:
 
 
 def _solve(pairs: _Correspondences, ext_s: float, ext_t: float, cfg: CoarseConfig, g: torch.Generator):
-    """-> (T or None, inlier mask [E], stats)"""
+    """-> (T or None, inlier mask [E], stats, competitive runner-up or None)"""
     p, q, w = pairs.p, pairs.q, pairs.w
     stats: dict = {}
+    runner_up = None
     if cfg.method == "r":
         rr = ransac_sim3(p, q, w, ext_s, ext_t, cfg.ransac, g)
         if rr is None:
-            return None, None, stats
+            return None, None, stats, None
         T, inl = rr.T_target_source, rr.inliers
         stats["hypotheses"] = rr.hypotheses
         stats["ransac_coverage"], stats["runner_up_coverage"] = rr.coverage, rr.runner_up_coverage
         stats["runner_up_angle_deg"] = rr.runner_up_angle_deg
+        if rr.runner_up is not None and rr.runner_up_coverage >= cfg.max_runner_up_ratio * rr.coverage:
+            runner_up = rr.runner_up
     else:
         s, R, t = solve_sim3(p[None], q[None], w[None])
         if not (torch.isfinite(s).all() and s[0] > 0):
-            return None, None, stats
+            return None, None, stats, None
         T = Sim3(float(s[0]), R[0], t[0])
         inl = (T.apply(p) - q).norm(dim=-1) < cfg.ransac.inlier_threshold * ext_t
     if cfg.covariance_weight > 0 and pairs.Hp is not None and inl.sum() >= 3:
@@ -228,7 +237,7 @@ def _solve(pairs: _Correspondences, ext_s: float, ext_t: float, cfg: CoarseConfi
         s, R, t = solve_sim3(p[inl][None], q[inl][None], w[inl][None], Hp, pairs.Hq[inl][None], cfg.covariance_weight)
         if torch.isfinite(s).all() and s[0] > 0:
             T = Sim3(float(s[0]), R[0], t[0])
-    return T, inl, stats
+    return T, inl, stats, runner_up
 
 
 def _support_verdict(stats: dict, cfg: CoarseConfig) -> tuple[bool, str]:
@@ -262,22 +271,29 @@ def _depth_verdict(source, target, T, ext_t, inlier_points, cfg: CoarseConfig, s
     if da.agreement < cfg.verify.min_agreement:
         return False, (f"rendered from the same {da.views} views of the overlap, only {da.agreement:.0%} of the "
                        f"pixels both maps draw agree in depth (at least {cfg.verify.min_agreement:.0%} needed)")
-    return True, (f"support above the thresholds and {da.agreement:.0%} of the pixels both maps draw agree in "
-                  f"depth")
+    return True, f"{da.agreement:.0%} of the pixels both maps draw agree in depth"
 
 
-def _verdict(pairs: _Correspondences, source, target, T: Sim3, cfg: CoarseConfig, stats: dict,
-             progress: Callable[[], None]) -> tuple[bool, str, Tensor]:
-    """The trust decision on T with a route's correspondences: support, then depth agreement; the figures go
-    into `stats`. progress() is called before the depth renders. -> (trusted, reason, inlier mask [E])"""
-    ext_t = target.robust_extent()
+def _support_stats(pairs: _Correspondences, T: Sim3, ext_t: float, cfg: CoarseConfig, stats: dict) -> Tensor:
+    """Support figures of T into `stats`. -> inlier mask [E]"""
     inl, cov, cov_frac = support(T, pairs.p, pairs.q, cfg.ransac.inlier_threshold * ext_t,
                                  cfg.ransac.coverage_voxel * ext_t)
     stats.update(inlier_fraction=float(inl.float().mean()), coverage_voxels=cov, coverage_fraction=cov_frac)
-    trusted, reason = _support_verdict(stats, cfg)
+    return inl
+
+
+def _verdict(pairs: _Correspondences, source, target, T: Sim3, cfg: CoarseConfig, stats: dict,
+             progress: Callable[[], None], check_support: bool = True) -> tuple[bool, str, Tensor]:
+    """The trust decision on T with a route's correspondences: support (unless `check_support` is off: a
+    contest's winner is trusted on depth), then depth agreement; the figures go into `stats`. progress() is
+    called before the depth renders. -> (trusted, reason, inlier mask [E])"""
+    ext_t = target.robust_extent()
+    inl = _support_stats(pairs, T, ext_t, cfg, stats)
+    trusted, reason = _support_verdict(stats, cfg) if check_support else (True, "")
     if cfg.verify.enabled and trusted:
         progress()
-        trusted, reason = _depth_verdict(source, target, T, ext_t, pairs.q[inl], cfg, stats)
+        trusted, why = _depth_verdict(source, target, T, ext_t, pairs.q[inl], cfg, stats)
+        reason = f"{reason} and {why}" if trusted and check_support else why
     return trusted, reason, inl
 
 
@@ -289,7 +305,7 @@ def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, prog
         return RouteResult(name, None, False, f"only {len(pairs.p)} correspondences were found", counts, {},
                            time.perf_counter() - t0)
     progress(f"{name} route: solving the closed-form Sim(3)" + (" in RANSAC" if cfg.method == "r" else ""))
-    T, _, stats = _solve(pairs, ext_s, ext_t, cfg, g)
+    T, _, stats, runner_up = _solve(pairs, ext_s, ext_t, cfg, g)
     if T is None or not _valid(T):
         return RouteResult(name, None, False, "every hypothesis was degenerate (zero scale or collinear points)",
                            counts, stats, time.perf_counter() - t0)
@@ -305,7 +321,7 @@ def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, prog
     trusted, reason, inl = _verdict(pairs, source, target, T, cfg, stats,
                                     lambda: progress(f"{name} route: rendering both maps to check depth agreement"))
     counts["inlier_pairs"] = int(inl.sum())
-    return RouteResult(name, T, trusted, reason, counts, stats, time.perf_counter() - t0)
+    return RouteResult(name, T, trusted, reason, counts, stats, time.perf_counter() - t0, runner_up)
 
 
 AGREEMENT_TIE = 0.02
@@ -325,6 +341,61 @@ def _best(results: dict[str, RouteResult]) -> RouteResult:
     agreement = lambda r: r.support.get("depth_agreement", 0.0)  # noqa: E731 - absent with the check off
     top = max(agreement(r) for r in trusted)
     return next(r for r in trusted if agreement(r) >= top - AGREEMENT_TIE)
+
+
+def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str, _Correspondences], source,
+             target, cand_s, cand_t, cfg: CoarseConfig, progress) -> tuple[RouteResult, bool]:
+    """Every route's result and competitive runner-up compete on depth agreement when they are distinct poses
+    (`contest.decide`). -> (the result, whether the contest decided its trust)"""
+    ext_t = target.robust_extent()
+    cands: list[tuple[Candidate, _Correspondences]] = []
+    for r in results.values():
+        if r.T_target_source is None:
+            continue
+        st = r.support
+        checked = "depth_agreement" in st
+        cands.append((Candidate(r.route, r.route, r.T_target_source, st["depth_agreement"] if checked else math.nan,
+                                int(st.get("depth_pixels", 0)), st.get("inlier_thickness", math.nan), r is best),
+                      sets[r.route]))
+        if r.runner_up is not None:
+            cands.append((Candidate(f"{r.route} runner-up", r.route, r.runner_up, math.nan, 0, math.nan),
+                          sets[r.route]))
+    centre = source.means[cand_s].double().mean(0)
+
+    def same_poses() -> list[list[bool]]:
+        return [[same_pose(a.T_target_source, b.T_target_source, centre, ext_t, cfg.ransac.distinct_deg,
+                           cfg.contest) for b, _ in cands] for a, _ in cands]
+
+    if all(all(row) for row in same_poses()):
+        return best, False
+    progress("the candidates disagree: rendering each to compare depth agreement")
+    for c, pairs in cands:
+        if "runner-up" in c.label and cfg.polish.enabled:
+            c.T_target_source = polish_icp(source.means[cand_s], target.means[cand_t], c.T_target_source, ext_t,
+                                           cfg.polish).T_target_source
+        if math.isnan(c.agreement):
+            st: dict = {}
+            inl = _support_stats(pairs, c.T_target_source, ext_t, cfg, st)
+            _depth_verdict(source, target, c.T_target_source, ext_t, pairs.q[inl], cfg, st)
+            c.agreement, c.pixels, c.thickness = st["depth_agreement"], st["depth_pixels"], st["inlier_thickness"]
+    v = decide([c for c, _ in cands], same_poses(), best.trusted, cfg.verify.min_thickness, cfg.verify.min_pixels,
+               cfg.contest)
+    won, pairs = cands[v.winner]
+    summary = [{**c.summary(), "competes": valid(c, cfg.verify.min_thickness, cfg.verify.min_pixels),
+                "rotation_from_result_deg": rotation_angle_deg(c.T_target_source, won.T_target_source)}
+               for c, _ in cands]
+    if v.reason is None:
+        best.support["contest"] = summary
+        return best, False
+    if won.incumbent:
+        stats, counts = dict(best.support), best.counts
+    else:
+        stats = dict(results[won.route].support)
+        inl = _support_stats(pairs, won.T_target_source, ext_t, cfg, stats)
+        stats.update(depth_agreement=won.agreement, depth_pixels=won.pixels, inlier_thickness=won.thickness)
+        counts = dict(results[won.route].counts, inlier_pairs=int(inl.sum()))
+    stats["contest"], stats["contest_winner"] = summary, won.label
+    return RouteResult(won.route, won.T_target_source, v.trusted, v.reason, counts, stats, best.seconds), True
 
 
 def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
@@ -387,14 +458,18 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
         seconds[name] = results[name].seconds
     if len(sets) == 2 and not any(r.trusted for r in results.values()):
         # Neither route alone is trusted: pooled, their correspondences may be.
-        union = _union(sets["semantic"], sets["geometric"])
-        results["union"] = _run_route("union", union, source, target, cand_s, cand_t, fs, ft, cfg, g, progress)
+        sets["union"] = _union(sets["semantic"], sets["geometric"])
+        results["union"] = _run_route("union", sets["union"], source, target, cand_s, cand_t, fs, ft, cfg, g,
+                                      progress)
         seconds["union"] = results["union"].seconds
     if semantic_error:
         results["semantic"] = RouteResult("semantic", None, False, semantic_error)
     best = _best(results)
     if best.T_target_source is None:
         raise RegistrationError("; ".join(f"{n} route: {r.reason}" for n, r in results.items()))
+    by_contest = False
+    if cfg.contest.enabled and cfg.verify.enabled:
+        best, by_contest = _contest(best, results, sets, source, target, cand_s, cand_t, cfg, progress)
     T, trusted, reason, support = best.T_target_source, best.trusted, best.reason, best.support
     fine_info: dict = {}
     if fine is not None:
@@ -407,10 +482,13 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
         fine_info["coarse_trusted"], fine_info["coarse_reason"] = trusted, reason
         if fr.refined:
             T = fr.T_target_source
-            pairs = sets[best.route] if best.route != "union" else _union(sets["semantic"], sets["geometric"])
             support = dict(support)
-            trusted, reason, _ = _verdict(pairs, source, target, T, cfg, support, lambda: progress(
-                "rendering both maps to check depth agreement of the refined transform"))
+            ok, why, _ = _verdict(sets[best.route], source, target, T, cfg, support, lambda: progress(
+                "rendering both maps to check depth agreement of the refined transform"), check_support=not by_contest)
+            if not by_contest:
+                trusted, reason = ok, why
+            elif trusted:  # the contest's winner, refined, must still pass the depth check
+                trusted, reason = ok, f"{best.reason}; refined, {why}" if ok else why
         if trusted and not fr.confirmed:
             trusted, reason = False, f"the fine stage cannot confirm it: {fr.reason}"
         seconds["fine"] = time.perf_counter() - t1

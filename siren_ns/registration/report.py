@@ -9,6 +9,7 @@ import torch
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.images import save_png
+from siren_ns.registration.contest import describe
 from siren_ns.render import render_map
 from siren_ns.render.view_planning import plan_views
 
@@ -67,6 +68,8 @@ def report_markdown(title: str, pairs: list[dict], fused_info: dict) -> str:
             if rs.get("depth_pixels"):
                 fig += f", depth agreement {rs['depth_agreement']:.0%}"
             lines.append(f"  - {name}: {'trusted' if r['trusted'] else 'not trusted'}; {fig}; {r['reason']}")
+        if s.get("contest"):
+            lines.append(f"- {describe(s['contest'])}")
         f = p.get("fine")
         if f:
             lines.append(f"- fine stage: **{'refined' if f['refined'] else 'coarse transform kept'}**, "

@@ -1,0 +1,130 @@
+"""When the candidate transforms disagree (the routes' results, RANSAC's runner-ups), they compete on depth
+agreement: the one figure that no route's correspondences can inflate.
+
+A symmetric floor, a repeated object or weak lifted features can give one route many correspondences that
+agree with a wrong transform (the hard suite's plain pairs: 180° turns about the floor's normal, covering
+2–3x the voxels the truth covers), while another route, or the runner-up, holds the right one with less
+correspondence support. Rendered from views of each candidate's overlap, the right one draws the same depths
+in both maps where the wrong one leaves objects floating over the other map's empty floor.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from siren_ns.geometry.sim3 import Sim3
+
+
+@dataclass
+class ContestConfig:
+    """How distinct candidate transforms are decided between."""
+
+    enabled: bool = True
+    """Let distinct candidates compete (costs a depth check per candidate, only when they disagree)."""
+    min_agreement: float = 0.7
+    """A candidate is trusted over the correspondence-supported result (or over a refusal) only with at least
+    this depth agreement... Measured on the hard suite's plain pairs (seeds 0–9): the geometric route's right
+    results 0.63–0.87 (0.77 or more where the semantic one was wrong), the best-drawing wrong candidates
+    0.52–0.70 (the semantic route's half-turns about the floor's normal, a geometric 112° turn)."""
+    margin: float = 0.08
+    """...and at least this much more than every distinct candidate (the right ones above led by 0.097–0.23)."""
+    keep_margin: float = 0.05
+    """A result trusted on its own support is refused when a distinct candidate's depth agreement comes within
+    this of its own, or exceeds it without the margins above. Correct semantic results on the hard suite led
+    the distinct geometric candidates by 0.11–0.30."""
+    same_shift: float = 0.1
+    """Two candidates are one pose when their rotations differ by less than `ransac.distinct_deg` and they put
+    the source's centre within this fraction of the target's extent of each other."""
+
+
+@dataclass
+class Candidate:
+    label: str
+    """'semantic', 'geometric runner-up', ..."""
+    route: str
+    T_target_source: Sim3
+    agreement: float
+    """Depth agreement (nan: not checkable)."""
+    pixels: int
+    thickness: float
+    incumbent: bool = False
+    """The result the routes' own trust decisions picked."""
+
+    def summary(self) -> dict:
+        return {"label": self.label, "depth_agreement": self.agreement, "depth_pixels": self.pixels,
+                "inlier_thickness": self.thickness}
+
+
+@dataclass
+class ContestVerdict:
+    winner: int
+    """Index of the candidate that is the result (the incumbent when the contest changes nothing)."""
+    trusted: bool
+    reason: str | None
+    """None: the incumbent's own verdict stands."""
+
+
+def rotation_angle_deg(A: Sim3, B: Sim3) -> float:
+    R = A.R.double() @ B.R.double().T
+    return math.degrees(math.acos(max(-1.0, min(1.0, (float(torch.trace(R)) - 1) / 2))))
+
+
+def same_pose(A: Sim3, B: Sim3, centre: torch.Tensor, target_extent: float, distinct_deg: float,
+              cfg: ContestConfig) -> bool:
+    """centre: [3] a source point in the overlap (where the two must agree)."""
+    shift = float((A.apply(centre[None].double()) - B.apply(centre[None].double())).norm())
+    return rotation_angle_deg(A, B) < distinct_deg and shift < cfg.same_shift * target_extent
+
+
+def valid(c: Candidate, min_thickness: float, min_pixels: int) -> bool:
+    return math.isfinite(c.agreement) and c.pixels >= min_pixels and c.thickness >= min_thickness
+
+
+def decide(cands: list[Candidate], same: list[list[bool]], incumbent_trusted: bool, min_thickness: float,
+           min_pixels: int, cfg: ContestConfig) -> ContestVerdict:
+    """same[i][j]: candidates i and j are one pose. Exactly one candidate is the incumbent."""
+    inc = next(i for i, c in enumerate(cands) if c.incumbent)
+    ok = [i for i, c in enumerate(cands) if valid(c, min_thickness, min_pixels)]
+    if not ok:
+        return ContestVerdict(inc, incumbent_trusted, None)
+    best = max(ok, key=lambda i: cands[i].agreement)
+    rivals = [cands[i].agreement for i in ok if not same[best][i]]
+    second = max(rivals, default=-math.inf)
+    lead = cands[best].agreement - second
+    if same[best][inc] and incumbent_trusted:
+        if lead >= cfg.keep_margin:
+            return ContestVerdict(inc, True, None)
+        rival = max((i for i in ok if not same[best][i]), key=lambda i: cands[i].agreement)
+        return ContestVerdict(inc, False, (
+            f"{cands[rival].label} gives a transform {rotation_angle_deg(cands[rival].T_target_source, cands[inc].T_target_source):.0f}° "
+            f"from it whose depths agree nearly as well ({cands[rival].agreement:.0%} against "
+            f"{cands[best].agreement:.0%}): the scene is symmetric or repetitive and the two cannot be told apart"))
+    if cands[best].agreement >= cfg.min_agreement and lead >= cfg.margin:
+        won = cands[best]
+        versus = f"the next distinct one's {second:.0%}" if rivals else "no distinct one checkable"
+        return ContestVerdict(best, True, (
+            f"of {len(cands)} candidates, {won.label}'s transform draws the depths of both maps best "
+            f"({won.agreement:.0%} agree, against {versus})"))
+    if incumbent_trusted:  # a distinct candidate draws better, but not clearly enough to take its place
+        return ContestVerdict(inc, False, (
+            f"{cands[best].label} gives a transform {rotation_angle_deg(cands[best].T_target_source, cands[inc].T_target_source):.0f}° "
+            f"from it whose depths agree better ({cands[best].agreement:.0%} against "
+            f"{cands[inc].agreement:.0%}), but not clearly enough (at least {cfg.min_agreement:.0%} and a lead of "
+            f"{cfg.margin:.0%} needed) to take its place"))
+    return ContestVerdict(inc, False, None)
+
+
+def describe(summary: list[dict]) -> str:
+    """One line for the console and report.md from the `support['contest']` record."""
+    parts = []
+    for c in summary:
+        agr = c["depth_agreement"]
+        fig = f"{agr:.0%}" if math.isfinite(agr) else "not checkable"
+        if math.isfinite(agr) and not c["competes"]:
+            fig += " (out: its support is flat or too little is drawn)"
+        turn = c["rotation_from_result_deg"]
+        parts.append(f"{c['label']} {fig}" + (", the result" if turn < 1e-6 else f", {turn:.0f}° from the result"))
+    return "candidates' depth agreement: " + "; ".join(parts)
