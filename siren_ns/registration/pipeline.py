@@ -469,7 +469,9 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
         raise RegistrationError("; ".join(f"{n} route: {r.reason}" for n, r in results.items()))
     by_contest = False
     if cfg.contest.enabled and cfg.verify.enabled:
+        t1 = time.perf_counter()
         best, by_contest = _contest(best, results, sets, source, target, cand_s, cand_t, cfg, progress)
+        seconds["contest"] = time.perf_counter() - t1
     T, trusted, reason, support = best.T_target_source, best.trusted, best.reason, best.support
     fine_info: dict = {}
     if fine is not None:
