@@ -52,10 +52,12 @@ class Candidate:
     thickness: float
     incumbent: bool = False
     """The result the routes' own trust decisions picked."""
+    same_as: str | None = None
+    """Not checked: one pose with this candidate, which was."""
 
     def summary(self) -> dict:
         return {"label": self.label, "depth_agreement": self.agreement, "depth_pixels": self.pixels,
-                "inlier_thickness": self.thickness}
+                "inlier_thickness": self.thickness, "same_pose_as": self.same_as}
 
 
 @dataclass
@@ -122,7 +124,8 @@ def describe(summary: list[dict]) -> str:
     parts = []
     for c in summary:
         agr = c["depth_agreement"]
-        fig = f"{agr:.0%}" if math.isfinite(agr) else "not checkable"
+        fig = f"{agr:.0%}" if math.isfinite(agr) else (
+            f"not checked (one pose with {c['same_pose_as']})" if c.get("same_pose_as") else "not checkable")
         if math.isfinite(agr) and not c["competes"]:
             fig += " (out: its support is flat or too little is drawn)"
         turn = c["rotation_from_result_deg"]

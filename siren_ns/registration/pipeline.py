@@ -369,19 +369,28 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
     if all(all(row) for row in same_poses()):
         return best, False
     progress("the candidates disagree: rendering each to compare depth agreement")
-    for c, pairs in cands:
+    for c, _ in cands:  # polished first: their final poses say which candidates are one pose
         if "runner-up" in c.label and cfg.polish.enabled:
             c.T_target_source = polish_icp(source.means[cand_s], target.means[cand_t], c.T_target_source, ext_t,
                                            cfg.polish).T_target_source
-        if math.isnan(c.agreement):
-            st: dict = {}
-            inl = _support_stats(pairs, c.T_target_source, ext_t, cfg, st)
-            _depth_verdict(source, target, c.T_target_source, ext_t, pairs.q[inl], cfg, st)
-            c.agreement, c.pixels, c.thickness = st["depth_agreement"], st["depth_pixels"], st["inlier_thickness"]
-    v = decide([c for c, _ in cands], same_poses(), best.trusted, cfg.verify.min_thickness, cfg.verify.min_pixels,
+    same = same_poses()
+    competes = lambda c: valid(c, cfg.verify.min_thickness, cfg.verify.min_pixels)  # noqa: E731
+    for i, (c, pairs) in enumerate(cands):
+        if not math.isnan(c.agreement):
+            continue
+        # One competing check per pose is enough: decide() compares poses by their best-drawing candidate.
+        twin = next((o for j, (o, _) in enumerate(cands) if j != i and same[i][j] and competes(o)), None)
+        if twin is not None:
+            c.same_as = twin.label
+            continue
+        st: dict = {}
+        inl = _support_stats(pairs, c.T_target_source, ext_t, cfg, st)
+        _depth_verdict(source, target, c.T_target_source, ext_t, pairs.q[inl], cfg, st)
+        c.agreement, c.pixels, c.thickness = st["depth_agreement"], st["depth_pixels"], st["inlier_thickness"]
+    v = decide([c for c, _ in cands], same, best.trusted, cfg.verify.min_thickness, cfg.verify.min_pixels,
                cfg.contest)
     won, pairs = cands[v.winner]
-    summary = [{**c.summary(), "competes": valid(c, cfg.verify.min_thickness, cfg.verify.min_pixels),
+    summary = [{**c.summary(), "competes": competes(c),
                 "rotation_from_result_deg": rotation_angle_deg(c.T_target_source, won.T_target_source)}
                for c, _ in cands]
     if v.reason is None:
