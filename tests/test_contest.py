@@ -57,3 +57,20 @@ def test_a_flat_or_unchecked_candidate_does_not_compete():
     assert v.winner == 0 and v.trusted and v.reason is None
     v = _decide((180, 0.65, 0.07), (178, 0.82, 0.017), (0.4, 0.81, 0.12), incumbent_trusted=False)
     assert v.winner == 2 and v.trusted
+
+
+def test_describe_names_each_candidate_and_why_it_did_not_compete():
+    from siren_ns.registration.contest import describe
+
+    line = describe([
+        {"label": "geometric", "depth_agreement": 0.874, "inlier_thickness": 0.09, "competes": True,
+         "rotation_from_result_deg": 0.0, "same_pose_as": None},
+        {"label": "semantic", "depth_agreement": 0.648, "inlier_thickness": 0.08, "competes": True,
+         "rotation_from_result_deg": 179.8, "same_pose_as": None},
+        {"label": "semantic runner-up", "depth_agreement": 0.82, "inlier_thickness": 0.017, "competes": False,
+         "rotation_from_result_deg": 178.0, "same_pose_as": None},
+        {"label": "union", "depth_agreement": math.nan, "inlier_thickness": math.nan, "competes": False,
+         "rotation_from_result_deg": 0.3, "same_pose_as": "geometric"},
+    ])
+    assert "geometric 87%, the result" in line and "semantic 65%, 180° from the result" in line
+    assert "82% (out:" in line and "not checked (one pose with geometric)" in line

@@ -34,7 +34,8 @@ class ContestConfig:
     keep_margin: float = 0.05
     """A result trusted on its own support is refused when a distinct candidate's depth agreement comes within
     this of its own, or exceeds it without the margins above. Correct semantic results on the hard suite led
-    the distinct geometric candidates by 0.11–0.30."""
+    the distinct geometric candidates by 0.11–0.28; the geometric route's correct result on hard-plain seed 4
+    led the semantic half-turn by 0.06."""
     same_shift: float = 0.1
     """Two candidates are one pose when their rotations differ by less than `ransac.distinct_deg` and they put
     the source's centre within this fraction of the target's extent of each other."""
