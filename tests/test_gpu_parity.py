@@ -155,3 +155,27 @@ def test_cuda_graphed_semantic_loss_matches_eager_and_never_syncs():
     param_rel = [_rel(b.detach(), a.detach()) for a, b in zip(eager_field.parameters(), graph_field.parameters())]
     _RESULTS["cuda_graph_vs_eager"] = {"loss_rel_max": max(loss_rel), "param_rel_max": max(param_rel)}
     assert max(param_rel) < 2e-3
+
+
+def test_coarse_stage_with_the_similarity_pass_on_cuda_matches_the_cpu():
+    import dataclasses
+
+    from siren_ns.bench.pairs import SUITES, make_registration_pair
+    from siren_ns.registration.pipeline import CoarseConfig, register_pair
+    from siren_ns.registration.similarity import mutual_top_k
+
+    g = torch.Generator().manual_seed(5)
+    a = torch.nn.functional.normalize(torch.randn(5000, 64, generator=g), dim=-1)
+    b = torch.nn.functional.normalize(torch.randn(6000, 64, generator=g), dim=-1)
+    cpu, gpu = mutual_top_k(a, b, 16), mutual_top_k(a.cuda(), b.cuda(), 16)
+    for c, d in zip(cpu, gpu):
+        assert torch.allclose(c.sims, d.sims.cpu(), atol=1e-5)
+        assert (c.idx == d.idx.cpu()).float().mean() > 0.999  # a swap between near-equal cosines is allowed
+    cfg = SUITES["easy"](0)
+    pair = make_registration_pair(dataclasses.replace(cfg, scene=dataclasses.replace(cfg.scene, n_gaussians=16_000)))
+    on_cpu = register_pair(pair.source, pair.target, CoarseConfig())
+    on_gpu = register_pair(pair.source, pair.target, CoarseConfig(device="cuda"))
+    assert on_cpu.trusted and on_gpu.trusted
+    R = on_cpu.T_target_source.R.double() @ on_gpu.T_target_source.R.double().T
+    assert torch.rad2deg(torch.acos(((torch.trace(R) - 1) / 2).clamp(-1, 1))) < 0.05
+    assert abs(on_cpu.T_target_source.s / on_gpu.T_target_source.s - 1) < 1e-3

@@ -118,6 +118,9 @@ def test_bad_inputs_are_named_and_refused(maps, tmp_path):
         run(_cfg(out, source=root / "b.ply", target=root / "a.ply", gt_transform=tmp_path / "gt.json"))
     with pytest.raises(RegisterError, match="text tower"):
         run(_cfg(out, source=root / "b.ply", target=root / "a.ply", queries=("chair",)))
+    if not torch.cuda.is_available():
+        with pytest.raises(RegisterError, match="--device cuda, but CUDA is not available"):
+            run(_cfg(out, source=root / "b.ply", target=root / "a.ply", device="cuda"))
     assert not out.exists() or not any(out.iterdir())
 
 

@@ -68,7 +68,8 @@ class RegisterConfig:
     seed: int = 0
     """Seed of every random choice."""
     device: str = "cpu"
-    """Device for rendering and encoding views: lifting features and the fine stage's renders (cpu, cuda)."""
+    """Device for rendering and encoding views (lifting features, the fine stage's renders) and for the coarse
+    stage's feature similarity pass (cpu, cuda)."""
     force: bool = False
     """Fuse and write even when the result is not trusted (support or depth agreement below the thresholds)."""
     drop_invalid: bool = False
@@ -187,6 +188,8 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
     """Registers and fuses; returns the transform.json document. Raises RegisterError (a SystemExit)."""
     console = console or Console()
     t_start = time.perf_counter()
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise RegisterError(f"--device {cfg.device}, but CUDA is not available here (use --device cpu)")
     paths = _input_paths(cfg)
     ground_truth = _read_ground_truth(cfg.gt_transform) if cfg.gt_transform else None
     maps = []
@@ -203,7 +206,7 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
                       + (f", '{maps[-1].encoder}' features" if maps[-1].features is not None else ", no features"))
     if cfg.coarse.route != "geometric":
         maps = _with_features(maps, cfg, console)
-    coarse = replace(cfg.coarse, method=cfg.method, seed=cfg.seed,
+    coarse = replace(cfg.coarse, method=cfg.method, seed=cfg.seed, device=cfg.device,
                      extract=replace(cfg.coarse.extract, queries=tuple(cfg.queries)))
     relevancy = _relevancy_fn(maps[0].encoder, cfg.queries) if cfg.queries else None
 

@@ -20,7 +20,7 @@ from siren_ns.registration.geometric import GeometricConfig, describe
 from siren_ns.registration.match import MatchConfig, fpfh_descriptors, match
 from siren_ns.registration.polish import PolishConfig, polish_icp
 from siren_ns.registration.ransac import RansacConfig, ransac_sim3, support
-from siren_ns.registration.similarity import mutual_top_k, normalise_features
+from siren_ns.registration.similarity import TopK, mutual_top_k, normalise_features
 from siren_ns.registration.verify import VerifyConfig, depth_agreement
 
 if TYPE_CHECKING:
@@ -82,6 +82,9 @@ class CoarseConfig:
     wrong results on real and hard pairs."""
     seed: int = 0
     """Seed of every random choice (subsets, partner sampling, RANSAC)."""
+    device: str = "cpu"
+    """Device of the feature similarity pass, the coarse stage's heaviest step (a product of the two maps'
+    features); the rest of the coarse stage runs on the CPU."""
 
 
 @dataclass
@@ -153,6 +156,13 @@ def unusable_reason(gmap: GaussianMap) -> str | None:
     return None
 
 
+def _top_k(fs: Tensor, ft: Tensor, cfg: CoarseConfig) -> tuple[TopK, TopK]:
+    """`mutual_top_k` on `cfg.device`, the candidate lists brought back to the CPU."""
+    dev = torch.device(cfg.device)
+    lists = mutual_top_k(fs.to(dev), ft.to(dev), cfg.match.candidates)
+    return tuple(TopK(t.sims.cpu(), t.idx.cpu()) for t in lists)
+
+
 def _semantic(source, target, cand_s, cand_t, cfg, g, relevancy) -> tuple[_Correspondences, Tensor, Tensor, str]:
     """Semantic correspondences between the candidates. -> (pairs, unit features fs [n, D], ft [m, D], rule)"""
     fs, ft = normalise_features(source.features[cand_s], target.features[cand_t])
@@ -164,7 +174,7 @@ def _semantic(source, target, cand_s, cand_t, cfg, g, relevancy) -> tuple[_Corre
         ht = fpfh_descriptors(target.means[cand_t], cfg.match.fpfh_radius * target.robust_extent())
         fs = torch.nn.functional.normalize(torch.cat((fs, a * hs), -1), dim=-1)
         ft = torch.nn.functional.normalize(torch.cat((ft, a * ht), -1), dim=-1)
-    s_to_t, t_to_s = mutual_top_k(fs, ft, cfg.match.candidates)
+    s_to_t, t_to_s = _top_k(fs, ft, cfg)
     rel = None
     if cfg.extract.queries:
         if relevancy is None:
@@ -191,7 +201,7 @@ def _geometric(source, target, cand_s, cand_t, cfg, g) -> _Correspondences:
     gt = describe(target.means[cand_t], target.quats[cand_t], target.log_scales[cand_t], target.robust_extent(),
                   cfg.geometric)
     fs, ft = normalise_features(gs.descriptors, gt.descriptors)
-    s_to_t, t_to_s = mutual_top_k(fs, ft, cfg.match.candidates)
+    s_to_t, t_to_s = _top_k(fs, ft, cfg)
     no_queries = ExtractConfig(**{**cfg.extract.__dict__, "queries": ()})
     sel = select_gaussians(gs.points, gt.points, fs, ft, s_to_t, t_to_s, no_queries, g)
     m = match(s_to_t, t_to_s, sel.source, sel.target, cfg.match, g)
