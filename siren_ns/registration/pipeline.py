@@ -83,8 +83,8 @@ class CoarseConfig:
     seed: int = 0
     """Seed of every random choice (subsets, partner sampling, RANSAC)."""
     device: str = "cpu"
-    """Device of the feature similarity pass, the coarse stage's heaviest step (a product of the two maps'
-    features); the rest of the coarse stage runs on the CPU."""
+    """Device of the feature similarity pass (a product of the two maps' features, the coarse stage's heaviest
+    step) and of the depth checks' renders; the rest of the coarse stage runs on the CPU."""
 
 
 @dataclass
@@ -268,7 +268,7 @@ def _support_verdict(stats: dict, cfg: CoarseConfig) -> tuple[bool, str]:
 
 
 def _depth_verdict(source, target, T, ext_t, inlier_points, cfg: CoarseConfig, stats: dict) -> tuple[bool, str]:
-    da = depth_agreement(source, target, T, inlier_points, cfg.verify, ext_t)
+    da = depth_agreement(source, target, T, inlier_points, cfg.verify, ext_t, cfg.device)
     stats.update(depth_agreement=da.agreement, depth_pixels=da.pixels, depth_shared_coverage=da.shared_coverage,
                  depth_median_difference=da.median_difference, depth_views=da.views, inlier_thickness=da.thickness)
     if da.thickness < cfg.verify.min_thickness:

@@ -149,9 +149,10 @@ def overlap_views(points: Tensor, views: int, width: int, height: int, enlarge: 
 
 
 def depth_agreement(source: GaussianMap, target: GaussianMap, T_target_source: Sim3, focus: Tensor,
-                    cfg: VerifyConfig, target_extent: float) -> DepthAgreement:
+                    cfg: VerifyConfig, target_extent: float, device: str = "cpu") -> DepthAgreement:
     """Render both maps (the source moved by T) from views around `focus` [P, 3] (target-frame points of the
-    overlap: the agreeing correspondences' target ends) and compare their depths."""
+    overlap: the agreeing correspondences' target ends) and compare their depths; the renders run on
+    `device`, the comparison on the CPU."""
     if len(focus) < 10:
         return DepthAgreement(float("nan"), 0, 0.0, 0.0, float("nan"), 0)
     cams, centre, R, lo, hi = overlap_views(focus.double(), cfg.views, cfg.width, cfg.height, cfg.enlarge)
@@ -163,9 +164,10 @@ def depth_agreement(source: GaussianMap, target: GaussianMap, T_target_source: S
         return DepthAgreement(float("nan"), 0, 0.0, thickness, float("nan"), len(cams))
     tol = cfg.depth_tolerance * target_extent
     with torch.no_grad():
-        a, b = render_map(tgt, cams), render_map(moved, cams)
-    da, db = a.depth[..., 0], b.depth[..., 0]
-    drawn_a, drawn_b = a.alpha[..., 0] > cfg.min_alpha, b.alpha[..., 0] > cfg.min_alpha
+        dev = torch.device(device)
+        a, b = (render_map(m.to(dev), cams.to(dev)) for m in (tgt, moved))
+    da, db = a.depth[..., 0].cpu(), b.depth[..., 0].cpu()
+    drawn_a, drawn_b = a.alpha[..., 0].cpu() > cfg.min_alpha, b.alpha[..., 0].cpu() > cfg.min_alpha
     both, either = drawn_a & drawn_b, drawn_a | drawn_b
     plane = dominant_plane(tgt.means, tol, cfg.plane_fraction) if cfg.skip_dominant_plane else None
     if plane is not None:
