@@ -173,8 +173,9 @@ def test_coarse_stage_with_the_similarity_pass_on_cuda_matches_the_cpu():
         assert (c.idx == d.idx.cpu()).float().mean() > 0.999  # a swap between near-equal cosines is allowed
     cfg = SUITES["easy"](0)
     pair = make_registration_pair(dataclasses.replace(cfg, scene=dataclasses.replace(cfg.scene, n_gaussians=16_000)))
-    on_cpu = register_pair(pair.source, pair.target, CoarseConfig())
-    on_gpu = register_pair(pair.source, pair.target, CoarseConfig(device="cuda"))
+    # the semantic route: the geometric one needs open3d, which a GPU machine's image may lack
+    on_cpu = register_pair(pair.source, pair.target, CoarseConfig(route="semantic"))
+    on_gpu = register_pair(pair.source, pair.target, CoarseConfig(route="semantic", device="cuda"))
     assert on_cpu.trusted and on_gpu.trusted
     R = on_cpu.T_target_source.R.double() @ on_gpu.T_target_source.R.double().T
     assert torch.rad2deg(torch.acos(((torch.trace(R) - 1) / 2).clamp(-1, 1))) < 0.05
