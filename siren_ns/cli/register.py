@@ -24,9 +24,9 @@ from siren_ns.io import MapReadError, read_map, write_ply
 from siren_ns.io.atomic import write_text_atomic
 from siren_ns.io.fused_record import FusedRecord, Submap, write_fused_record
 from siren_ns.method.run_format import write_nerfstudio_run
+from siren_ns.registration.contest import describe
 from siren_ns.registration.frames import in_data_frames
 from siren_ns.registration.fuse import FuseConfig, fuse
-from siren_ns.registration.contest import describe
 from siren_ns.registration.fine import FineConfig
 from siren_ns.registration.lift import LiftConfig, lift_features
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair, unusable_reason
@@ -68,8 +68,8 @@ class RegisterConfig:
     seed: int = 0
     """Seed of every random choice."""
     device: str = "cpu"
-    """Device for rendering and encoding views (lifting features, the fine stage's renders) and for the coarse
-    stage's feature similarity pass (cpu, cuda)."""
+    """Device for rendering and encoding views (lifting features, the depth checks, the fine stage) and for the
+    coarse stage's feature similarity pass (cpu, cuda)."""
     force: bool = False
     """Fuse and write even when the result is not trusted (support or depth agreement below the thresholds)."""
     drop_invalid: bool = False

@@ -3,7 +3,7 @@ agreement: the one figure that no route's correspondences can inflate.
 
 A symmetric floor, a repeated object or weak lifted features can give one route many correspondences that
 agree with a wrong transform (the hard suite's plain pairs: 180° turns about the floor's normal, covering
-2–3x the voxels the truth covers), while another route, or the runner-up, holds the right one with less
+2–6x the voxels the truth covers), while another route, or the runner-up, holds the right one with less
 correspondence support. Rendered from views of each candidate's overlap, the right one draws the same depths
 in both maps where the wrong one leaves objects floating over the other map's empty floor.
 """
@@ -97,14 +97,15 @@ def decide(cands: list[Candidate], same: list[list[bool]], incumbent_trusted: bo
     rivals = [cands[i].agreement for i in ok if not same[best][i]]
     second = max(rivals, default=-math.inf)
     lead = cands[best].agreement - second
+    turn = lambda i: rotation_angle_deg(cands[i].T_target_source, cands[inc].T_target_source)  # noqa: E731
     if same[best][inc] and incumbent_trusted:
         if lead >= cfg.keep_margin:
             return ContestVerdict(inc, True, None)
         rival = max((i for i in ok if not same[best][i]), key=lambda i: cands[i].agreement)
         return ContestVerdict(inc, False, (
-            f"{cands[rival].label} gives a transform {rotation_angle_deg(cands[rival].T_target_source, cands[inc].T_target_source):.0f}° "
-            f"from it whose depths agree nearly as well ({cands[rival].agreement:.0%} against "
-            f"{cands[best].agreement:.0%}): the scene is symmetric or repetitive and the two cannot be told apart"))
+            f"{cands[rival].label} gives a transform {turn(rival):.0f}° from it whose depths agree nearly as well "
+            f"({cands[rival].agreement:.0%} against {cands[best].agreement:.0%}): the scene is symmetric or "
+            f"repetitive and the two cannot be told apart"))
     if cands[best].agreement >= cfg.min_agreement and lead >= cfg.margin:
         won = cands[best]
         versus = f"the next distinct one's {second:.0%}" if rivals else "no distinct one checkable"
@@ -113,8 +114,8 @@ def decide(cands: list[Candidate], same: list[list[bool]], incumbent_trusted: bo
             f"({won.agreement:.0%} agree, against {versus})"))
     if incumbent_trusted:  # a distinct candidate draws better, but not clearly enough to take its place
         return ContestVerdict(inc, False, (
-            f"{cands[best].label} gives a transform {rotation_angle_deg(cands[best].T_target_source, cands[inc].T_target_source):.0f}° "
-            f"from it whose depths agree better ({cands[best].agreement:.0%} against "
+            f"{cands[best].label} gives a transform {turn(best):.0f}° from it whose depths agree better "
+            f"({cands[best].agreement:.0%} against "
             f"{cands[inc].agreement:.0%}), but not clearly enough (at least {cfg.min_agreement:.0%} and a lead of "
             f"{cfg.margin:.0%} needed) to take its place"))
     return ContestVerdict(inc, False, None)
