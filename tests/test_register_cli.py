@@ -66,7 +66,9 @@ def test_two_maps_register_fuse_and_write_everything(maps, tmp_path):
     assert torch.allclose(torch.tensor(saved["T_target_source"]["matrix"], dtype=torch.float64), T.matrix())
     assert saved["pairs"][0]["T_target_source_data_frames"] is None  # .ply maps have no data frame
     fused = read_map(out / "fused.ply")
-    assert len(fused) == len(pair.source) + len(pair.target) and fused.features is not None
+    dropped = doc["fused"]["duplicates_dropped"]
+    assert 0 < dropped < len(pair.source)  # the overlap's duplicates (default dedupe radius)
+    assert len(fused) == len(pair.source) + len(pair.target) - dropped and fused.features is not None
     run_map = read_map(doc["fused"]["config"])
     assert len(run_map) == len(fused)
     assert (out / "report.md").read_text().count(".png") >= 3
@@ -84,7 +86,7 @@ def test_several_maps_each_registered_to_the_first(maps, tmp_path):
     T_ac = Sim3.from_dict(doc["pairs"][1]["T_target_source"])
     assert rotation_error_deg(T_ab.R, pair.T_target_source.R) < 1.0
     assert rotation_error_deg(T_ac.R, (pair.T_target_source @ T_c_b.inverse()).R) < 1.0
-    assert doc["fused"]["gaussians"] == len(pair.target) + 2 * len(pair.source)
+    assert doc["fused"]["gaussians"] == len(pair.target) + 2 * len(pair.source) - doc["fused"]["duplicates_dropped"]
 
 
 def test_disjoint_maps_are_refused_and_nothing_is_written(tmp_path):
@@ -229,7 +231,8 @@ def test_drop_invalid_drops_nan_gaussians(maps, tmp_path):
     with pytest.raises(RegisterError, match="--drop-invalid"):
         run(_cfg(tmp_path / "out", source=tmp_path / "nan.ply", target=root / "a.ply", fine=False))
     doc = run(_semantic_cfg(tmp_path / "out", source=tmp_path / "nan.ply", target=root / "a.ply", drop_invalid=True))
-    assert doc["pairs"][0]["trusted"] and doc["fused"]["gaussians"] == len(pair.target) + len(pair.source) - 5
+    assert doc["pairs"][0]["trusted"]
+    assert doc["fused"]["gaussians"] == len(pair.target) + len(pair.source) - 5 - doc["fused"]["duplicates_dropped"]
 
 
 def test_in_model_frames_undoes_in_data_frames():

@@ -329,7 +329,7 @@ def test_depth_agreement_separates_the_truth_from_wrong_transforms(suite, seed):
 
 def test_fuse_moves_the_source_and_keeps_features():
     pair = _small("easy", 2)
-    fused, dropped = fuse(pair.target, pair.source, pair.T_target_source, FuseConfig())
+    fused, dropped = fuse(pair.target, pair.source, pair.T_target_source, FuseConfig(dedupe_radius=0.0))
     assert dropped == 0 and len(fused) == len(pair.source) + len(pair.target)
     assert torch.allclose(fused.means[len(pair.target):].double(), pair.T_target_source.apply(pair.source.means.double()),
                           atol=1e-3 * pair.target.robust_extent())

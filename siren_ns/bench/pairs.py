@@ -50,6 +50,8 @@ class RegistrationPair:
     """Ground truth."""
     source_in_overlap: Tensor
     """[N_source] bool: the Gaussian lies in the band both crops contain (floaters excluded)."""
+    T_target_scene: Sim3 | None = None
+    """Where the target frame puts the scene (for references of the whole scene: `scene_reference`)."""
 
 
 def easy_suite(seed: int) -> PairConfig:
@@ -133,7 +135,18 @@ def make_registration_pair(cfg: PairConfig = PairConfig()) -> RegistrationPair:
         target=target_scene.transformed(T_target_scene),
         T_target_source=T_target_scene @ T_source_scene.inverse(),
         source_in_overlap=band,
+        T_target_scene=T_target_scene,
     )
+
+
+def scene_reference(cfg: PairConfig, pair: RegistrationPair, density: float = 2.0) -> GaussianMap:
+    """The whole scene of a pair, uncropped, crisp and without floaters, at `density` times the target's
+    Gaussian density, in the target's frame: what a fused map of the pair should look like."""
+    layout = make_layout(cfg.scene)
+    g = torch.Generator().manual_seed(cfg.seed * 7919 + 23)
+    pts, nrm, rgb, sp, feat = sample_surfaces(layout, int(cfg.scene.n_gaussians * density), g)
+    gm = gaussians_from_surfaces(pts, nrm, rgb, sp, feat, cfg.scene, g, f"synthetic(seed={cfg.scene.seed}, whole)")
+    return gm.transformed(pair.T_target_scene)
 
 
 def mirrored(gmap: GaussianMap) -> GaussianMap:

@@ -240,9 +240,10 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
                                 f"(--force writes it anyway)")
         results.append(res)
 
-    fused = target
+    fused, duplicates = target, 0
     for source, res in zip(maps[1:], results):
-        fused, _ = fuse(fused, source, res.T_target_source, cfg.fusion)
+        fused, dropped = fuse(fused, source, res.T_target_source, cfg.fusion)
+        duplicates += dropped
     fused = replace(fused, source=f"fused({', '.join(str(p) for p in paths)})")
 
     out = cfg.output_dir
@@ -278,8 +279,8 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
                               len(m), str(p)) for k, (p, m) in enumerate(zip(paths, maps))]
             record = write_fused_record(FusedRecord(submaps, 0, cfg.drop_invalid, (out / "transform.json").resolve()),
                                         run_dir)
-        fused_info = {"gaussians": len(fused), "config": str(config), "ply": str(out / "fused.ply"),
-                      "record": str(record)}
+        fused_info = {"gaussians": len(fused), "duplicates_dropped": duplicates, "config": str(config),
+                      "ply": str(out / "fused.ply"), "record": str(record)}
         doc = {
             "siren_ns_version": package_version("siren-ns"),
             "method": "SIREN-R" if cfg.method == "r" else "SIREN-NR",
