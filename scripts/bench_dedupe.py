@@ -8,8 +8,6 @@ from views around the overlap, where both maps draw the same surfaces.
 
 from __future__ import annotations
 
-import dataclasses
-import math
 import statistics
 import sys
 from dataclasses import dataclass
@@ -21,6 +19,7 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from siren_ns.bench.pairs import SUITES, make_registration_pair, scene_reference  # noqa: E402
+from siren_ns.images import psnr  # noqa: E402
 from siren_ns.registration.fuse import FuseConfig, fuse  # noqa: E402
 from siren_ns.registration.verify import overlap_views  # noqa: E402
 from siren_ns.render import render_map  # noqa: E402
@@ -38,10 +37,6 @@ class BenchDedupe:
     """Views around the overlap."""
     size: tuple[int, int] = (160, 120)
     """Width and height of each view."""
-
-
-def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
-    return float(-10 * math.log10(max(float(((a - b) ** 2).mean()), 1e-12)))
 
 
 def main(args: BenchDedupe) -> None:

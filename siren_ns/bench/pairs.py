@@ -50,7 +50,7 @@ class RegistrationPair:
     """Ground truth."""
     source_in_overlap: Tensor
     """[N_source] bool: the Gaussian lies in the band both crops contain (floaters excluded)."""
-    T_target_scene: Sim3 | None = None
+    T_target_scene: Sim3
     """Where the target frame puts the scene (for references of the whole scene: `scene_reference`)."""
 
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
+from siren_ns.geometry.metrics import rotation_error_deg
 from siren_ns.geometry.sim3 import Sim3
 
 
@@ -70,16 +71,11 @@ class ContestVerdict:
     """None: the incumbent's own verdict stands."""
 
 
-def rotation_angle_deg(A: Sim3, B: Sim3) -> float:
-    R = A.R.double() @ B.R.double().T
-    return math.degrees(math.acos(max(-1.0, min(1.0, (float(torch.trace(R)) - 1) / 2))))
-
-
 def same_pose(A: Sim3, B: Sim3, centre: torch.Tensor, target_extent: float, distinct_deg: float,
               cfg: ContestConfig) -> bool:
     """centre: [3] a source point in the overlap (where the two must agree)."""
     shift = float((A.apply(centre[None].double()) - B.apply(centre[None].double())).norm())
-    return rotation_angle_deg(A, B) < distinct_deg and shift < cfg.same_shift * target_extent
+    return rotation_error_deg(A.R, B.R) < distinct_deg and shift < cfg.same_shift * target_extent
 
 
 def valid(c: Candidate, min_thickness: float, min_pixels: int) -> bool:
@@ -97,7 +93,7 @@ def decide(cands: list[Candidate], same: list[list[bool]], incumbent_trusted: bo
     rivals = [cands[i].agreement for i in ok if not same[best][i]]
     second = max(rivals, default=-math.inf)
     lead = cands[best].agreement - second
-    turn = lambda i: rotation_angle_deg(cands[i].T_target_source, cands[inc].T_target_source)  # noqa: E731
+    turn = lambda i: rotation_error_deg(cands[i].T_target_source.R, cands[inc].T_target_source.R)  # noqa: E731
     if same[best][inc] and incumbent_trusted:
         if lead >= cfg.keep_margin:
             return ContestVerdict(inc, True, None)

@@ -12,9 +12,10 @@ import torch
 from torch import Tensor
 
 from siren_ns.gaussians import GaussianMap
+from siren_ns.geometry.metrics import rotation_error_deg
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration.closed_form import covariance_factors, resolve_axis_labels, solve_sim3
-from siren_ns.registration.contest import Candidate, ContestConfig, decide, rotation_angle_deg, same_pose, valid
+from siren_ns.registration.contest import Candidate, ContestConfig, decide, same_pose, valid
 from siren_ns.registration.extract import ExtractConfig, prefilter, select_gaussians
 from siren_ns.registration.geometric import GeometricConfig, describe
 from siren_ns.registration.match import MatchConfig, fpfh_descriptors, match
@@ -358,32 +359,24 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
     """Every route's result and competitive runner-up compete on depth agreement when they are distinct poses
     (`contest.decide`). -> (the result, whether the contest decided its trust)"""
     ext_t = target.robust_extent()
-    cands: list[tuple[Candidate, _Correspondences]] = []
-    for r in results.values():
-        if r.T_target_source is None:
-            continue
-        st = r.support
-        checked = "depth_agreement" in st
-        cands.append((Candidate(r.route, r.route, r.T_target_source, st["depth_agreement"] if checked else math.nan,
-                                int(st.get("depth_pixels", 0)), st.get("inlier_thickness", math.nan), r is best),
-                      sets[r.route]))
-        if r.runner_up is not None:
-            cands.append((Candidate(f"{r.route} runner-up", r.route, r.runner_up, math.nan, 0, math.nan),
-                          sets[r.route]))
     centre = source.means[cand_s].double().mean(0)
-
-    def same_poses() -> list[list[bool]]:
-        return [[same_pose(a.T_target_source, b.T_target_source, centre, ext_t, cfg.ransac.distinct_deg,
-                           cfg.contest) for b, _ in cands] for a, _ in cands]
-
-    if all(all(row) for row in same_poses()):
+    one_pose = lambda A, B: same_pose(A, B, centre, ext_t, cfg.ransac.distinct_deg, cfg.contest)  # noqa: E731
+    routes = [r for r in results.values() if r.T_target_source is not None]
+    poses = [T for r in routes for T in (r.T_target_source, r.runner_up) if T is not None]
+    if all(one_pose(A, B) for A in poses for B in poses):
         return best, False
     progress("the candidates disagree: rendering each to compare depth agreement")
-    for c, _ in cands:  # polished first: their final poses say which candidates are one pose
-        if "runner-up" in c.label and cfg.polish.enabled:
-            c.T_target_source = polish_icp(source.means[cand_s], target.means[cand_t], c.T_target_source, ext_t,
-                                           cfg.polish).T_target_source
-    same = same_poses()
+    cands: list[tuple[Candidate, _Correspondences]] = []
+    for r in routes:
+        st = r.support
+        cands.append((Candidate(r.route, r.route, r.T_target_source, st.get("depth_agreement", math.nan),
+                                int(st.get("depth_pixels", 0)), st.get("inlier_thickness", math.nan), r is best),
+                      sets[r.route]))
+        if r.runner_up is not None:  # polished like the route's result, before poses are compared
+            T = r.runner_up if not cfg.polish.enabled else polish_icp(
+                source.means[cand_s], target.means[cand_t], r.runner_up, ext_t, cfg.polish).T_target_source
+            cands.append((Candidate(f"{r.route} runner-up", r.route, T, math.nan, 0, math.nan), sets[r.route]))
+    same = [[one_pose(a.T_target_source, b.T_target_source) for b, _ in cands] for a, _ in cands]
     competes = lambda c: valid(c, cfg.verify.min_thickness, cfg.verify.min_pixels)  # noqa: E731
     for i, (c, pairs) in enumerate(cands):
         if not math.isnan(c.agreement):
@@ -401,7 +394,7 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
                cfg.contest)
     won, pairs = cands[v.winner]
     summary = [{**c.summary(), "competes": competes(c),
-                "rotation_from_result_deg": rotation_angle_deg(c.T_target_source, won.T_target_source)}
+                "rotation_from_result_deg": rotation_error_deg(c.T_target_source.R, won.T_target_source.R)}
                for c, _ in cands]
     if v.reason is None:
         best.support["contest"] = summary
