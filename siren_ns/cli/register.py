@@ -43,10 +43,12 @@ class RegisterError(SystemExit):
 
 @dataclass
 class RegisterConfig:
-    """Register Gaussian-splat maps (nerfstudio runs or 3DGS .ply files) and fuse them into one."""
+    """Register Gaussian-splat maps (nerfstudio runs, 3DGS .ply, compressed .ply or .splat files) and fuse them
+    into one."""
 
     source: Optional[Path] = None
-    """Map to move: a nerfstudio run's config.yml (or its folder) or a 3DGS .ply."""
+    """Map to move: a nerfstudio run's config.yml (or its folder), a 3DGS .ply (INRIA or PlayCanvas compressed) or
+    a .splat."""
     target: Optional[Path] = None
     """Map whose frame the result is in."""
     maps: tuple[Path, ...] = ()

@@ -2,7 +2,8 @@
 
 Vertex properties (float32): x y z, nx ny nz (zeros), f_dc_0..2, f_rest_0..3K-1 (channel-major:
 f_rest_{c*K + k} is coefficient k of colour channel c), opacity (logit), scale_0..2 (log),
-rot_0..3 (wxyz). Maps with degree-0 colour may instead carry uchar red green blue.
+rot_0..3 (wxyz). Maps with degree-0 colour may instead carry uchar red green blue. PlayCanvas's compressed
+.ply (SuperSplat, splat-transform: `compressed_ply`) is read too.
 
 Per-Gaussian semantic features travel in extra columns `feat_0..feat_{D-1}` (float32), with
 the encoder named in a header comment `siren_ns_encoder <name>`; viewers ignore both.
@@ -19,6 +20,7 @@ import torch
 from siren_ns.gaussians import GaussianMap, sh_degree_of
 from siren_ns.geometry.sh_rotation import rgb_to_sh
 from siren_ns.io.atomic import atomic_path
+from siren_ns.io.compressed_ply import decompress, is_compressed
 from siren_ns.io.errors import MapReadError
 
 
@@ -32,6 +34,7 @@ ENCODER_COMMENT = "siren_ns_encoder"
 
 
 def _parse_header(path: Path, raw: bytes):
+    """-> (format, [(element name, count, [(property, numpy type or None for lists)])], comments, data offset)"""
     end = raw.find(b"end_header")
     if not raw.startswith(b"ply") or end < 0:
         raise MapReadError(path, "not a PLY file (no 'ply' magic or no end_header)")
@@ -49,7 +52,10 @@ def _parse_header(path: Path, raw: bytes):
         elif parts[0] == "comment":
             comments.append(line[len("comment"):].strip())
         elif parts[0] == "element":
-            elements.append((parts[1], int(parts[2]), []))
+            try:
+                elements.append((parts[1], int(parts[2]), []))
+            except (IndexError, ValueError):
+                raise MapReadError(path, f"malformed PLY element line {line!r}") from None
         elif parts[0] == "property":
             if not elements:
                 raise MapReadError(path, "PLY property before any element")
@@ -61,34 +67,47 @@ def _parse_header(path: Path, raw: bytes):
                 elements[-1][2].append((parts[2], _PLY_TYPES[parts[1]]))
     if fmt not in ("binary_little_endian", "binary_big_endian", "ascii"):
         raise MapReadError(path, f"unsupported PLY format {fmt!r}")
-    if not elements or elements[0][0] != "vertex":
-        raise MapReadError(path, "PLY file has no leading 'vertex' element")
-    _, count, props = elements[0]
-    if any(t is None for _, t in props):
-        raise MapReadError(path, "list properties in the vertex element are not Gaussian splat data")
-    return fmt, count, props, comments, nl + 1
+    if not any(name == "vertex" for name, _, _ in elements):
+        raise MapReadError(path, "PLY file has no 'vertex' element")
+    return fmt, elements, comments, nl + 1
 
 
-def _read_vertices(path: Path) -> tuple[dict, list[str]]:
+def _read_elements(path: Path) -> tuple[dict[str, dict], list[str]]:
+    """Every element of a PLY file up to the last one a splat uses. -> ({element: {property: [count]}}, comments)"""
     if not path.exists():
         raise MapReadError(path, "file does not exist")
     raw = path.read_bytes()
-    fmt, count, props, comments, offset = _parse_header(path, raw)
+    fmt, elements, comments, offset = _parse_header(path, raw)
+    # Meshes and others may follow the splat data with elements of lists (faces); nothing after the last
+    # element a splat file uses is read.
+    used = max(i for i, (name, _, _) in enumerate(elements) if name in ("vertex", "chunk", "sh"))
+    out: dict[str, dict] = {}
     if fmt == "ascii":
-        try:
-            arr = np.loadtxt(raw[offset:].decode().splitlines()[:count], dtype=np.float64, ndmin=2)
-        except ValueError as e:
-            raise MapReadError(path, f"malformed ASCII PLY data ({e})") from None
-        if arr.shape != (count, len(props)):
-            raise MapReadError(path, f"ASCII PLY holds {arr.shape} values, expected {count} rows of {len(props)}")
-        return {name: arr[:, i] for i, (name, _) in enumerate(props)}, comments
-    order = "<" if fmt == "binary_little_endian" else ">"
-    dtype = np.dtype([(name, order + t) for name, t in props])
-    need = dtype.itemsize * count
-    if len(raw) - offset < need:
-        raise MapReadError(path, f"truncated: {len(raw) - offset} bytes of vertex data, {need} expected for {count} vertices")
-    data = np.frombuffer(raw, dtype=dtype, count=count, offset=offset)
-    return {name: data[name] for name in dtype.names}, comments
+        lines = raw[offset:].decode(errors="replace").splitlines()
+    for name, count, props in elements[:used + 1]:
+        if any(t is None for _, t in props):
+            raise MapReadError(path, f"list properties in the PLY element '{name}' are not Gaussian splat data")
+        if fmt == "ascii":
+            try:
+                arr = np.loadtxt(lines[:count], dtype=np.float64, ndmin=2) if count else np.zeros((0, len(props)))
+            except ValueError as e:
+                raise MapReadError(path, f"malformed ASCII PLY data in element '{name}' ({e})") from None
+            if arr.shape != (count, len(props)):
+                raise MapReadError(path, f"ASCII PLY element '{name}' holds {arr.shape} values, expected {count} rows "
+                                         f"of {len(props)}")
+            lines = lines[count:]
+            out[name] = {p: arr[:, i] for i, (p, _) in enumerate(props)}
+            continue
+        order = "<" if fmt == "binary_little_endian" else ">"
+        dtype = np.dtype([(p, order + t) for p, t in props])
+        need = dtype.itemsize * count
+        if len(raw) - offset < need:
+            raise MapReadError(path, f"truncated: {len(raw) - offset} bytes left for the PLY element '{name}', {need} "
+                                     f"expected for {count} rows")
+        data = np.frombuffer(raw, dtype=dtype, count=count, offset=offset)
+        offset += need
+        out[name] = {p: data[p] for p in dtype.names}
+    return out, comments
 
 
 def _stack(cols: dict, names: list[str], path: Path) -> np.ndarray:
@@ -110,9 +129,21 @@ def read_ply(path, drop_invalid: bool = False) -> GaussianMap:
     Non-finite Gaussians are an error naming their count, unless `drop_invalid` drops them.
     """
     path = Path(path)
-    cols, comments = _read_vertices(path)
+    elements, comments = _read_elements(path)
+    if is_compressed(elements):
+        cols = decompress(elements, path)
+    else:
+        cols = elements["vertex"]
+    return gaussian_map_from_columns(cols, comments, path, drop_invalid)
+
+
+def gaussian_map_from_columns(cols: dict, comments: list[str], path: Path, drop_invalid: bool) -> GaussianMap:
+    """A GaussianMap from the INRIA 3DGS columns (x y z, f_dc_*, f_rest_*, opacity, scale_*, rot_*, feat_*)."""
     n = len(next(iter(cols.values()))) if cols else 0
     means = _stack(cols, ["x", "y", "z"], path)
+    if not any(k in cols for k in ("opacity", "scale_0", "rot_0")):
+        raise MapReadError(path, "has points but no opacity, scale_* or rot_* properties: a point cloud, not a "
+                                 "Gaussian splat map")
     if "f_dc_0" in cols:
         dc = _stack(cols, ["f_dc_0", "f_dc_1", "f_dc_2"], path)
     elif "red" in cols:
