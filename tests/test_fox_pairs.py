@@ -133,7 +133,7 @@ def test_estimate_in_data_frames_composes_the_runs_dataparser_transforms(tmp_pat
     T_mt = model_from_data(json.loads((tmp_path / "tgt" / "dataparser_transforms.json").read_text()))
     T_model = T_mt @ T_data @ T_ms.inverse()
     got = fp.estimate_in_data_frames({"T_target_source": T_model.to_dict(), "T_target_source_data_frames": None}, pair)
-    torch.testing.assert_close(got.matrix(), T_data.matrix(), atol=1e-5, rtol=1e-6)  # from_dict reads float32
+    torch.testing.assert_close(got.matrix(), T_data.matrix(), atol=1e-9, rtol=1e-9)
     direct = fp.estimate_in_data_frames({"T_target_source": T_model.to_dict(),
                                          "T_target_source_data_frames": T_data.to_dict()}, pair)
     torch.testing.assert_close(direct.matrix(), T_data.matrix(), atol=1e-5, rtol=1e-6)

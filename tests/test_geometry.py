@@ -81,8 +81,8 @@ def test_sim3_algebra_and_json():
     C = Sim3.from_matrix(A.matrix())
     assert math.isclose(C.s, A.s, rel_tol=1e-12)
     torch.testing.assert_close(C.R, A.R)
-    D = Sim3.from_json(A.to_json())
-    torch.testing.assert_close(D.matrix(), A.matrix())
+    D = Sim3.from_json(A.to_json())  # exact: JSON keeps every bit of a float64
+    assert D.s == A.s and torch.equal(D.R, A.R) and torch.equal(D.t, A.t)
     with pytest.raises(ValueError):
         Sim3(-1.0, torch.eye(3), torch.zeros(3))
 

@@ -98,7 +98,8 @@ class Sim3:
 
     @staticmethod
     def from_dict(d: dict) -> "Sim3":
-        return Sim3(d["scale"], torch.tensor(d["rotation"]), torch.tensor(d["translation"]))
+        return Sim3(d["scale"], torch.tensor(d["rotation"], dtype=torch.float64),
+                    torch.tensor(d["translation"], dtype=torch.float64))
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2)
