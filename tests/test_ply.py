@@ -101,6 +101,19 @@ def test_bad_inputs_name_the_file(tmp_path):
     with pytest.raises(MapReadError, match="truncated") as e:
         read_ply(trunc)
     assert str(trunc) in str(e.value)
+    twice = tmp_path / "twice.ply"
+    twice.write_bytes(good.read_bytes().replace(b"property float y\n", b"property float x\n", 1))
+    with pytest.raises(MapReadError, match=r"more than once: \['x'\]"):
+        read_ply(twice)
+    empty = tmp_path / "empty.ply"
+    raw = good.read_bytes()
+    empty.write_bytes(raw[:raw.index(b"end_header\n") + 11].replace(b"element vertex 20\n", b"element vertex 0\n", 1))
+    with pytest.raises(MapReadError, match="holds no Gaussians"):
+        read_ply(empty)
+    negative = tmp_path / "negative.ply"
+    negative.write_bytes(good.read_bytes().replace(b"element vertex 20\n", b"element vertex -5\n", 1))
+    with pytest.raises(MapReadError, match="negative count"):
+        read_ply(negative)
 
 
 def test_sh_count_matching_no_degree(tmp_path):
@@ -151,3 +164,11 @@ def test_failed_write_leaves_existing_file_intact(tmp_path, monkeypatch):
         write_ply(bad, p)
     assert p.read_bytes() == before
     assert not list(tmp_path.glob(".*tmp"))
+
+
+def test_finite_mask_of_empty_and_partly_invalid_maps():
+    gmap = random_map(6, n_features=3)
+    gmap.features[2, 1] = float("nan")
+    gmap.opacity_logits[4, 0] = float("-inf")
+    assert gmap.finite_mask().tolist() == [True, True, False, True, False, True]
+    assert gmap.select(torch.zeros(6, dtype=torch.bool)).finite_mask().shape == (0,)

@@ -126,6 +126,22 @@ def test_bad_inputs_are_named_and_refused(maps, tmp_path):
     assert not out.exists() or not any(out.iterdir())
 
 
+def test_output_dirs_that_cannot_be_made_or_would_overwrite_an_input_are_refused_first(maps, tmp_path):
+    root, _ = maps
+    afile = tmp_path / "afile.txt"
+    afile.write_text("not a folder")
+    for out in (afile, afile / "sub"):
+        with pytest.raises(RegisterError, match="is a file"):
+            run(_cfg(out, source=root / "b.ply", target=root / "a.ply"))
+    inputs = tmp_path / "inputs"
+    inputs.mkdir()
+    (inputs / "fused.ply").write_bytes((root / "b.ply").read_bytes())
+    digest = _digest(inputs / "fused.ply")
+    with pytest.raises(RegisterError, match="would write its fused.ply over this input"):
+        run(_cfg(inputs, source=inputs / "fused.ply", target=root / "a.ply"))
+    assert _digest(inputs / "fused.ply") == digest and sorted(f.name for f in inputs.iterdir()) == ["fused.ply"]
+
+
 def test_lifting_gives_plain_maps_unit_features_from_rendered_views():
     pair = _pair(seed=1, n=4000)
     plain = dataclasses.replace(pair.source, features=None, encoder=None)

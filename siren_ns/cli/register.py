@@ -106,6 +106,26 @@ def _input_paths(cfg: RegisterConfig) -> list[Path]:
     return [cfg.target, cfg.source]
 
 
+OUTPUT_FILES = ("transform.json", "report.md", "fused.ply")
+"""What a registration writes at the top of --output-dir (besides pictures and the run folder)."""
+
+
+def _check_output_dir(out: Path, inputs: list[Path]) -> None:
+    """Refuse, before any work, an output folder that cannot be made or whose outputs would replace an input."""
+    if out.exists() and not out.is_dir():
+        raise RegisterError(f"--output-dir {out} is a file, not a folder")
+    parent = out
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise RegisterError(f"--output-dir {out}: {parent} is a file, so the folder cannot be made")
+    written = {(out / name).resolve() for name in OUTPUT_FILES}
+    for p in inputs:
+        if p.resolve() in written:
+            raise RegisterError(f"{p}: the registration would write its {p.name} over this input; choose another "
+                                f"--output-dir")
+
+
 def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Console) -> list[GaussianMap]:
     """Every map with features of one encoder: lift them where missing or of another encoder."""
     from siren_ns.semantics import EncoderWeightsMissing, available_encoders
@@ -193,6 +213,7 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise RegisterError(f"--device {cfg.device}, but CUDA is not available here (use --device cpu)")
     paths = _input_paths(cfg)
+    _check_output_dir(cfg.output_dir, paths)
     ground_truth = _read_ground_truth(cfg.gt_transform) if cfg.gt_transform else None
     maps = []
     for p in paths:

@@ -56,6 +56,8 @@ def _parse_header(path: Path, raw: bytes):
                 elements.append((parts[1], int(parts[2]), []))
             except (IndexError, ValueError):
                 raise MapReadError(path, f"malformed PLY element line {line!r}") from None
+            if elements[-1][1] < 0:
+                raise MapReadError(path, f"PLY element '{parts[1]}' has a negative count ({parts[2]})")
         elif parts[0] == "property":
             if not elements:
                 raise MapReadError(path, "PLY property before any element")
@@ -87,6 +89,10 @@ def _read_elements(path: Path) -> tuple[dict[str, dict], list[str]]:
     for name, count, props in elements[:used + 1]:
         if any(t is None for _, t in props):
             raise MapReadError(path, f"list properties in the PLY element '{name}' are not Gaussian splat data")
+        names = [p for p, _ in props]
+        if len(set(names)) != len(names):
+            twice = sorted({p for p in names if names.count(p) > 1})
+            raise MapReadError(path, f"the PLY element '{name}' names properties more than once: {twice}")
         if fmt == "ascii":
             try:
                 arr = np.loadtxt(lines[:count], dtype=np.float64, ndmin=2) if count else np.zeros((0, len(props)))
@@ -140,6 +146,8 @@ def read_ply(path, drop_invalid: bool = False) -> GaussianMap:
 def gaussian_map_from_columns(cols: dict, comments: list[str], path: Path, drop_invalid: bool) -> GaussianMap:
     """A GaussianMap from the INRIA 3DGS columns (x y z, f_dc_*, f_rest_*, opacity, scale_*, rot_*, feat_*)."""
     n = len(next(iter(cols.values()))) if cols else 0
+    if n == 0:
+        raise MapReadError(path, "holds no Gaussians (its vertex element is empty)")
     means = _stack(cols, ["x", "y", "z"], path)
     if not any(k in cols for k in ("opacity", "scale_0", "rot_0")):
         raise MapReadError(path, "has points but no opacity, scale_* or rot_* properties: a point cloud, not a "
