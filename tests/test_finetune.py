@@ -172,6 +172,10 @@ def test_bad_inputs_fail_before_training_and_write_nothing(fused, finetuned, tmp
         run(_cfg(config, out, submaps=(5,)))
     with pytest.raises(FinetuneError, match="no view is usable"):
         run(_cfg(config, out, min_coverage=1.01))
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder")
+    with pytest.raises(FinetuneError, match="afile is a file, not a folder"):
+        run(_cfg(config, afile))
 
     b, kept = root / "b.ply", root / "b.kept"
     shutil.move(b, kept)

@@ -32,6 +32,7 @@ from siren_ns.finetune.dataset import SubmapViews, write_finetune_dataset
 from siren_ns.finetune.prune import dataset_views, prune_checkpoint, view_support
 from siren_ns.finetune.views import ViewPlanConfig, plan_submap_views
 from siren_ns.io import MapReadError, read_map
+from siren_ns.io.atomic import folder_problem
 from siren_ns.io.fused_record import FusedRecord, read_fused_record, write_fused_record
 from siren_ns.io.nerfstudio_run import newest_checkpoint, read_run_config
 from siren_ns.method.run_format import METHOD_NAME
@@ -234,6 +235,9 @@ def run(cfg: FinetuneConfig, console: Optional[Console] = None) -> FinetuneResul
                for k in chosen]
 
     output_dir = (cfg.output_dir or config.resolve().parent.parent.parent.parent).resolve()
+    problem = folder_problem(output_dir)
+    if problem:
+        raise FinetuneError(f"--output-dir {output_dir} {problem}")
     experiment = cfg.experiment or (base.experiment_name if str(base.experiment_name).endswith("-finetuned")
                                     else f"{base.experiment_name}-finetuned")
     run_dir, timestamp = _new_run_dir(output_dir, experiment)

@@ -21,7 +21,7 @@ from rich.console import Console
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.io import MapReadError, read_map, write_ply
-from siren_ns.io.atomic import write_text_atomic
+from siren_ns.io.atomic import folder_problem, write_text_atomic
 from siren_ns.io.fused_record import FusedRecord, Submap, write_fused_record
 from siren_ns.method.run_format import write_nerfstudio_run
 from siren_ns.registration.contest import describe
@@ -112,13 +112,9 @@ OUTPUT_FILES = ("transform.json", "report.md", "fused.ply")
 
 def _check_output_dir(out: Path, inputs: list[Path]) -> None:
     """Refuse, before any work, an output folder that cannot be made or whose outputs would replace an input."""
-    if out.exists() and not out.is_dir():
-        raise RegisterError(f"--output-dir {out} is a file, not a folder")
-    parent = out
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise RegisterError(f"--output-dir {out}: {parent} is a file, so the folder cannot be made")
+    problem = folder_problem(out)
+    if problem:
+        raise RegisterError(f"--output-dir {out} {problem}")
     written = {(out / name).resolve() for name in OUTPUT_FILES}
     for p in inputs:
         if p.resolve() in written:

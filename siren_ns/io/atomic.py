@@ -30,3 +30,17 @@ def write_bytes_atomic(path, data: bytes) -> None:
 
 def write_text_atomic(path, text: str) -> None:
     write_bytes_atomic(path, text.encode())
+
+
+def folder_problem(path: Path) -> str | None:
+    """Why `path` cannot be (or be made) a folder to write into, in words, or None."""
+    if path.exists() and not path.is_dir():
+        return "is a file, not a folder"
+    parent = path
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"cannot be made: {parent} is a file"
+    if not os.access(parent, os.W_OK):
+        return f"cannot be written: {parent} is not writable"
+    return None
