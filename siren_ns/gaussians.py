@@ -192,6 +192,14 @@ class GaussianMap:
         lo, hi = self.robust_box(percentile)
         return (hi - lo).norm().item()
 
+    def centred(self) -> tuple["GaussianMap", Tensor]:
+        """The map moved so that its robust box's centre is the origin, and that centre ([3] float64). Float32
+        positions far from the origin (a georeferenced map) keep too little precision for renders and closed
+        forms computed from them; moved near it, what precision they have is kept."""
+        lo, hi = self.robust_box()
+        c = (lo + hi) / 2
+        return replace(self, means=(self.means.double() - c.to(self.means.device)).to(self.means.dtype)), c
+
     def transformed(self, T: Sim3) -> "GaussianMap":
         """The map expressed in another frame: means s R μ + t, quats q_R ⊗ q, log-scales + log s,
         SH bands 1–3 rotated by R; opacity, dc and features unchanged."""

@@ -234,6 +234,26 @@ def test_siren_r_registers_generated_pairs(suite, seed):
     assert re < 1.0 and te < 1.0 and se < 2.0, (re, te, se)
 
 
+def test_maps_far_from_the_origin_register_as_well_as_near_it():
+    """A georeferenced frame: positions of a million units, stored in float32 as a .ply holds them (quantised
+    by 1/16 there, 1 % of this map's extent). The maps are worked on centred, so the renders of the depth check
+    and the fine stage keep what precision the positions have (uncentred, the fine stage cannot confirm)."""
+    from siren_ns.registration.fine import FineConfig
+
+    pair = _small("easy", 0)
+    far = Sim3(1.0, torch.eye(3), torch.tensor([1.0e6, -2.0e5, 3.0e4], dtype=torch.float64))
+    source = pair.source.transformed(far)
+    res = register_pair(source, pair.target, CoarseConfig(), fine=FineConfig(views=8, width=192, height=144))
+    moved = dataclasses.replace(pair, source=source, T_target_source=pair.T_target_source @ far.inverse())
+    re, te, se = _errors(res, moved)
+    assert res.trusted and res.fine["confirmed"], res.reason
+    assert re < 1.0 and te < 1.0 and se < 2.0, (re, te, se)
+    reported = Sim3.from_dict(res.routes[res.route]["T_target_source"])  # in the frames the maps were given in
+    pts = source.means[pair.source_in_overlap].double()
+    off = (reported.apply(pts) - moved.T_target_source.apply(pts)).norm(dim=-1).mean()
+    assert off < 0.01 * pair.target.robust_extent()
+
+
 def test_disjoint_maps_are_not_trusted():
     pair = _small("easy", 0, overlap=0.0)
     res = register_pair(pair.source, pair.target, CoarseConfig())

@@ -248,9 +248,10 @@ def lift_features(gmap: GaussianMap, cfg: LiftConfig, progress: Callable[[int, i
     """The map with per-Gaussian unit features (float16) from `cfg.encoder`, each the blending-weighted average
     of the 2D features of the pixels it renders into over the planned views; Gaussians no view saw take their
     nearest seen neighbour's feature. progress(i, n) after each view. Raises ValueError when no Gaussian was seen."""
-    sums, weights, stats = lift_sums(gmap, cfg, progress, device)
+    near_origin, _ = gmap.centred()  # features do not depend on the frame; renders far from the origin lose them
+    sums, weights, stats = lift_sums(near_origin, cfg, progress, device)
     try:
-        feats, seen = features_from_sums(gmap.means.to(device), sums, weights, cfg.min_weight)
+        feats, seen = features_from_sums(near_origin.means.to(device), sums, weights, cfg.min_weight)
     except ValueError:
         raise ValueError(f"{gmap.source}: no Gaussian was visible in any of the {stats['views']} rendered views") from None
     encoder = stats.pop("encoder")

@@ -433,7 +433,9 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
     g = torch.Generator().manual_seed(cfg.seed)
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
-    source, target = source.to("cpu"), target.to("cpu")
+    (source, c_s), (target, c_t) = source.to("cpu").centred(), target.to("cpu").centred()
+    # Everything below works on the centred maps; transforms are reported between the maps as given.
+    to_input = lambda T: Sim3(1.0, torch.eye(3), c_t) @ T @ Sim3(1.0, torch.eye(3), -c_s)  # noqa: E731
 
     progress("extracting Gaussians")
     cand_s, cand_t = prefilter(source, cfg.extract, g), prefilter(target, cfg.extract, g)
@@ -492,7 +494,8 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
         t1 = time.perf_counter()
         fr = refine(source, target, T, fine, progress)
         fine_info = fr.summary()
-        fine_info["T_target_source_coarse"] = T.to_dict()
+        fine_info["T_target_source"] = to_input(fr.T_target_source).to_dict()
+        fine_info["T_target_source_coarse"] = to_input(T).to_dict()
         fine_info["coarse_trusted"], fine_info["coarse_reason"] = trusted, reason
         if fr.refined:
             T = fr.T_target_source
@@ -513,5 +516,9 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
         rule = f"{rule}; and {geometric_rule}"
     elif best.route == "geometric":
         rule = geometric_rule
-    return RegistrationResult(T, trusted, reason, rule, best.route, {n: r.summary() for n, r in results.items()},
-                              counts, support, seconds, fine_info)
+    routes = {n: r.summary() for n, r in results.items()}
+    for n, r in results.items():
+        if r.T_target_source is not None:
+            routes[n]["T_target_source"] = to_input(r.T_target_source).to_dict()
+    return RegistrationResult(to_input(T), trusted, reason, rule, best.route, routes, counts, support, seconds,
+                              fine_info)
