@@ -172,3 +172,14 @@ def test_finite_mask_of_empty_and_partly_invalid_maps():
     gmap.opacity_logits[4, 0] = float("-inf")
     assert gmap.finite_mask().tolist() == [True, True, False, True, False, True]
     assert gmap.select(torch.zeros(6, dtype=torch.bool)).finite_mask().shape == (0,)
+
+
+def test_json_outputs_are_strict(tmp_path):
+    import json
+
+    from siren_ns.io.atomic import write_json_atomic
+
+    write_json_atomic(tmp_path / "doc.json", {"a": float("nan"), "b": [1.5, float("inf")], "c": {"d": 2}})
+    text = (tmp_path / "doc.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text) == {"a": None, "b": [1.5, None], "c": {"d": 2}}

@@ -123,6 +123,11 @@ def test_bad_inputs_are_named_and_refused(maps, tmp_path):
     if not torch.cuda.is_available():
         with pytest.raises(RegisterError, match="--device cuda, but CUDA is not available"):
             run(_cfg(out, source=root / "b.ply", target=root / "a.ply", device="cuda"))
+    for device in ("nonsense", "CUDA"):
+        with pytest.raises(RegisterError, match="is not a torch device"):
+            run(_cfg(out, source=root / "b.ply", target=root / "a.ply", device=device))
+    with pytest.raises(RegisterError, match="--view-width, --view-height and --dataset-views must be at least 1"):
+        run(_cfg(out, source=root / "b.ply", target=root / "a.ply", view_width=0))
     assert not out.exists() or not any(out.iterdir())
 
 
@@ -261,3 +266,22 @@ def test_in_model_frames_undoes_in_data_frames():
     back = in_model_frames(in_data_frames(T, extras[0], extras[1]), extras[0], extras[1])
     assert torch.allclose(back.matrix(), T.matrix(), atol=1e-9)
     assert in_model_frames(T, {}, extras[1]) is None
+
+
+def test_maps_whose_encoder_cannot_run_here_are_lifted_with_the_lift_encoder(maps, tmp_path, monkeypatch):
+    """Both maps carry features of an encoder whose weights are missing (CLIP, offline) but of two widths:
+    they are lifted with --lift.encoder rather than refused."""
+    from siren_ns.cli.register import _with_features
+    from rich.console import Console
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))  # no cached weights
+    _, pair = maps
+    a = dataclasses.replace(pair.target, encoder="openclip")
+    b = dataclasses.replace(pair.source, encoder="openclip", features=pair.source.features[:, :32])
+    console = Console(record=True, width=200)
+    lifted = _with_features([a, b], _cfg(tmp_path, lift=LiftConfig(outside_views=3, inside_views=1, rotations=1)),
+                            console)
+    assert all(m.encoder == "xfeat" and m.features.shape[1] == lifted[0].features.shape[1] for m in lifted)
+    text = console.export_text()
+    assert "encoder 'openclip' cannot run here" in text and "(it has 'openclip' features)" in text

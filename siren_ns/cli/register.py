@@ -21,7 +21,7 @@ from rich.console import Console
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.io import MapReadError, read_map, write_ply
-from siren_ns.io.atomic import folder_problem, write_text_atomic
+from siren_ns.io.atomic import folder_problem, write_json_atomic, write_text_atomic
 from siren_ns.io.fused_record import FusedRecord, Submap, write_fused_record
 from siren_ns.method.run_format import write_nerfstudio_run
 from siren_ns.registration.contest import describe
@@ -85,9 +85,10 @@ class RegisterConfig:
     view_height: int = 240
     """Height of the report's pictures and of the dataset's views, pixels."""
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
-    """Coarse-stage settings (--method, --queries and --seed above override theirs)."""
+    """Coarse-stage settings (--method, --queries, --seed and --device above override theirs)."""
     fine_stage: FineConfig = field(default_factory=FineConfig)
-    """Fine-stage settings (views, correspondences, solver, rounds, the confirmation threshold)."""
+    """Fine-stage settings (views, correspondences, solver, rounds, the confirmation threshold; --device above
+    overrides its device)."""
     lift: LiftConfig = field(default_factory=LiftConfig)
     """How features are made for maps that have none."""
     fusion: FuseConfig = field(default_factory=FuseConfig)
@@ -130,13 +131,24 @@ def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Consol
     if len(have) == 1 and all(m.features is not None for m in maps):
         return maps
     existing = {e for e, _ in have}
-    enc = next(iter(existing)) if len(existing) == 1 and next(iter(existing)) in available_encoders() else cfg.lift.encoder
+    enc = cfg.lift.encoder
+    if len(existing) == 1 and next(iter(existing)) in available_encoders():
+        own = next(iter(existing))
+        try:  # the maps' own encoder keeps their features' meaning (text queries), where it can run here
+            from siren_ns.semantics import get_encoder
+
+            get_encoder(own)
+            enc = own
+        except EncoderWeightsMissing as e:
+            console.print(f"[yellow]the maps' encoder '{own}' cannot run here ({str(e).splitlines()[0]}): lifting "
+                          f"with --lift.encoder '{enc}' instead")
     lift = replace(cfg.lift, encoder=enc)
     # Every map is lifted, those with trained features too: lifted and trained features of one encoder are not
     # alike enough to match (real fox pair: 11 % of pairs agree, refused; both lifted: 25 %, trusted).
     out = []
     for m in maps:
         why = ("has no features" if m.features is None else f"has '{m.encoder}' features" if m.encoder != enc
+               else f"has {m.features.shape[1]}-wide features, unlike another map's" if len(have) > 1
                else "is lifted too, like the other maps")
         t = time.perf_counter()
         with console.status(f"{Path(m.source).name} {why}: lifting '{enc}' features from rendered views") as st:
@@ -147,8 +159,9 @@ def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Consol
                 raise RegisterError(f"{m.source} {why} and encoder '{enc}' cannot run: {e}") from None
             except (KeyError, ValueError) as e:
                 raise RegisterError(f"{m.source}: lifting features failed: {e}") from None
-        console.print(f"lifted '{enc}' features onto {Path(m.source).name} in {time.perf_counter() - t:.1f} s "
-                      f"({m.extra['lifted']['views']} views, {m.extra['lifted']['seen_fraction']:.0%} of Gaussians seen)")
+        console.print(f"lifted '{enc}' features onto {Path(m.source).name} (it {why}) in {time.perf_counter() - t:.1f} "
+                      f"s ({m.extra['lifted']['views']} views, {m.extra['lifted']['seen_fraction']:.0%} of Gaussians "
+                      f"seen)")
         out.append(m)
     return out
 
@@ -206,8 +219,15 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
     """Registers and fuses; returns the transform.json document. Raises RegisterError (a SystemExit)."""
     console = console or Console()
     t_start = time.perf_counter()
-    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+    try:
+        device = torch.device(cfg.device)
+    except RuntimeError:
+        raise RegisterError(f"--device {cfg.device!r} is not a torch device (cpu, cuda, cuda:1, ...)") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
         raise RegisterError(f"--device {cfg.device}, but CUDA is not available here (use --device cpu)")
+    if min(cfg.view_width, cfg.view_height, cfg.dataset_views) < 1:
+        raise RegisterError(f"--view-width, --view-height and --dataset-views must be at least 1 (got "
+                            f"{cfg.view_width}, {cfg.view_height}, {cfg.dataset_views})")
     paths = _input_paths(cfg)
     _check_output_dir(cfg.output_dir, paths)
     ground_truth = _read_ground_truth(cfg.gt_transform) if cfg.gt_transform else None
@@ -314,7 +334,7 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
         }
         if len(pairs) == 1:
             doc["T_target_source"] = pairs[0]["T_target_source"]
-        write_text_atomic(staging / "transform.json", json.dumps(doc, indent=2))
+        write_json_atomic(staging / "transform.json", doc)
         write_text_atomic(staging / "report.md", report_markdown("SIREN registration", pairs, fused_info))
         for f in staging.iterdir():
             os.replace(f, out / f.name)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import tempfile
 from contextlib import contextmanager
@@ -44,3 +46,18 @@ def folder_problem(path: Path) -> str | None:
     if not os.access(parent, os.W_OK):
         return f"cannot be written: {parent} is not writable"
     return None
+
+
+def _finite_or_none(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_none(v) for v in obj]
+    return obj
+
+
+def write_json_atomic(path, doc) -> None:
+    """`doc` as strict JSON (NaN and infinities, which other languages' parsers reject, written as null)."""
+    write_text_atomic(path, json.dumps(_finite_or_none(doc), indent=2, allow_nan=False) + "\n")
