@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+from siren_ns.geometry.sh_rotation import SH_C0
 from siren_ns.io.errors import MapReadError
 
 CHUNK = 256
 """Splats per chunk row."""
-SH_C0 = 0.28209479177387814
 _PACKED = ("packed_position", "packed_rotation", "packed_scale", "packed_color")
 _BOUNDS = tuple(f"{m}_{a}" for m in ("min", "max") for a in ("x", "y", "z")) + tuple(
     f"{m}_scale_{a}" for m in ("min", "max") for a in ("x", "y", "z"))

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from siren_ns.io.compressed_ply import SH_C0
 from siren_ns.gaussians import GaussianMap
+from siren_ns.geometry.sh_rotation import SH_C0
 from siren_ns.io.errors import MapReadError
 from siren_ns.io.ply import gaussian_map_from_columns
 
