@@ -191,3 +191,20 @@ def test_point_cloud_ply_is_named_as_such(tmp_path):
     with pytest.raises(MapReadError, match="a point cloud, not a Gaussian splat map") as e:
         read_map(path)
     assert "points3D.ply" in str(e.value)
+
+
+def test_double_precision_positions_report_their_float32_rounding(tmp_path):
+    gmap = random_map(50, sh_degree=0, seed=2)
+    names = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
+             "rot_0", "rot_1", "rot_2", "rot_3"]
+    rows = np.concatenate([gmap.means.double().numpy() + np.array([1.0e6, 0.0, 0.0]), gmap.sh_dc.numpy(),
+                           gmap.opacity_logits.numpy(), gmap.log_scales.numpy(), gmap.quats.numpy()], 1)
+    header = "ply\nformat binary_little_endian 1.0\nelement vertex 50\n" + "".join(
+        f"property double {n}\n" for n in names) + "end_header\n"
+    far, near = tmp_path / "far.ply", tmp_path / "near.ply"
+    far.write_bytes(header.encode() + rows.astype("<f8").tobytes())
+    rows[:, 0] -= 1.0e6
+    near.write_bytes(header.encode() + rows.astype("<f8").tobytes())
+    rounding = read_ply(far).extra["position_rounding"]
+    assert 1e-3 < rounding <= 1 / 32 + 1e-9  # float32 spacing near 1e6 is 1/16
+    assert read_ply(near).extra["position_rounding"] < 1e-6

@@ -187,8 +187,20 @@ def gaussian_map_from_columns(cols: dict, comments: list[str], path: Path, drop_
         features=None if feats is None else torch.from_numpy(feats),
         source=str(path),
         encoder=encoder if feats is not None else None,
+        extra=_rounding_note(cols, means),
     )
     return drop_or_refuse_invalid(gmap, path, drop_invalid)
+
+
+def _rounding_note(cols: dict, means: np.ndarray) -> dict:
+    """{"position_rounding": largest change of a coordinate} when double-precision positions were rounded to
+    float32 (a map far from the origin loses detail that way), else {}."""
+    xyz = [np.asarray(cols[a]) for a in ("x", "y", "z")]
+    if all(c.dtype != np.float64 for c in xyz):
+        return {}
+    with np.errstate(invalid="ignore"):
+        err = np.nanmax(np.abs(np.stack(xyz, -1) - means.astype(np.float64)))
+    return {"position_rounding": float(err)}
 
 
 def drop_or_refuse_invalid(gmap: GaussianMap, path, drop_invalid: bool) -> GaussianMap:
