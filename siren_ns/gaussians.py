@@ -144,7 +144,7 @@ class GaussianMap:
         ok = torch.ones(len(self), dtype=torch.bool, device=self.device)
         for name, t in self._tensor_fields().items():
             if t is not None:
-                ok &= torch.isfinite(t.float()).flatten(1).all(-1) if t.dim() > 1 else torch.isfinite(t.float())
+                ok &= torch.isfinite(t.float()).flatten(1).all(-1)  # every field is [N, ...]: 0 rows too
         return ok
 
     @staticmethod
