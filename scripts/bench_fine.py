@@ -52,7 +52,7 @@ def _pairs(args) -> list[tuple[str, object, object, Sim3]]:
     for folder in args.fox:
         from siren_ns.bench.fox_pairs import read_pair
         from siren_ns.io import read_map
-        from siren_ns.registration.frames import in_model_frames
+        from siren_ns.geometry.frames import in_model_frames
 
         pair = read_pair(folder)
         s, t = read_map(pair.source_config), read_map(pair.target_config)

@@ -75,7 +75,7 @@ def fused_config(reg_dir: Path) -> Path:
 
 def model_frame(gmap):
     from siren_ns.geometry.sim3 import Sim3
-    from siren_ns.registration.frames import model_from_data
+    from siren_ns.geometry.frames import model_from_data
 
     dp = gmap.extra.get("dataparser_transforms")
     return model_from_data(dp) if dp else Sim3.identity()

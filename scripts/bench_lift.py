@@ -143,7 +143,7 @@ def fox_pairs(root: Path) -> list[tuple[str, GaussianMap, GaussianMap, Sim3 | No
     the run's "config", and "T_target_source_data_frames" {"scale", "rotation", "translation"}), the truth moved
     into the runs' model frames through their dataparser transforms."""
     from siren_ns.io import read_map
-    from siren_ns.registration.frames import model_from_data
+    from siren_ns.geometry.frames import model_from_data
 
     out = []
     for spec in sorted(root.rglob("pair.json")):

@@ -39,7 +39,7 @@ from siren_ns.geometry.sh_rotation import sh_to_rgb  # noqa: E402
 from siren_ns.io import read_map  # noqa: E402
 from siren_ns.io.atomic import write_text_atomic  # noqa: E402
 from siren_ns.registration.fine import FineConfig  # noqa: E402
-from siren_ns.registration.frames import in_model_frames  # noqa: E402
+from siren_ns.geometry.frames import in_model_frames  # noqa: E402
 from siren_ns.registration.lift import LiftConfig, lift_features  # noqa: E402
 from siren_ns.registration.local_features import LocalFeatureConfig  # noqa: E402
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair  # noqa: E402

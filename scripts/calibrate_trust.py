@@ -138,7 +138,7 @@ def load_fox_pair(path: Path) -> tuple[GaussianMap, GaussianMap, Sim3, str]:
     """(source, target, T_target_source between their model frames, name) of a scripts/make_fox_pairs.py pair."""
     from siren_ns.bench.fox_pairs import read_pair
     from siren_ns.io import read_map
-    from siren_ns.registration.frames import model_from_data
+    from siren_ns.geometry.frames import model_from_data
 
     pair = read_pair(path)
     src, tgt = read_map(pair.source_config), read_map(pair.target_config)

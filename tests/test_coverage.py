@@ -1,4 +1,4 @@
-"""Training-camera coverage masks of ns-siren-finetune (siren_ns.finetune.coverage)."""
+"""Training cameras of a run, and the coverage masks of ns-siren-finetune (siren_ns.finetune.coverage)."""
 
 from __future__ import annotations
 
@@ -6,45 +6,44 @@ import json
 
 import torch
 
-from siren_ns.finetune.coverage import TrainingCameras, covered_pixels, seen_by, training_cameras
+from siren_ns.finetune.coverage import best_seen_pixels
 from siren_ns.geometry.sim3 import Sim3
+from siren_ns.io.training_cameras import training_cameras
 from siren_ns.render import PinholeCameras, look_at
 from siren_ns.render.cameras import OPENCV_TO_OPENGL
+from siren_ns.render.visibility import DepthBuffers
 
 K = torch.tensor([[50.0, 0, 40], [0, 50.0, 30], [0, 0, 1]], dtype=torch.float64)
 
 
-def _one_camera(c2w):
-    return TrainingCameras(c2w[None].double(), K[None], torch.tensor([[80.0, 60.0]], dtype=torch.float64))
+def _wall_buffers(*xs):
+    """Depth buffers of cameras at (x, 0, 0) looking down +z at a wall at z = 5 (each sees x' in [x-4, x+4))."""
+    c2w = torch.eye(4, dtype=torch.float64).repeat(len(xs), 1, 1)
+    c2w[:, 0, 3] = torch.tensor(xs, dtype=torch.float64)
+    return DepthBuffers(c2w, K.repeat(len(xs), 1, 1), [torch.full((60, 80), 5.0) for _ in xs])
 
 
-def test_seen_by_is_in_front_and_inside_the_image():
-    cams = _one_camera(torch.eye(4, dtype=torch.float64))  # at the origin looking down +z (OpenCV)
-    pts = torch.tensor([[0.0, 0, 5], [0, 0, -5], [100, 0, 5], [3.9, 2.9, 5], [4.1, 0, 5]], dtype=torch.float64)
-    # u = 50 x / z + 40 lies in [0, 80) for x/z in [-0.8, 0.8); v likewise for y/z in [-0.6, 0.6)
-    assert seen_by(pts, cams).tolist() == [True, False, False, True, False]
-    second = TrainingCameras(torch.stack((torch.eye(4, dtype=torch.float64), _flip())), K[None].repeat(2, 1, 1),
-                             torch.tensor([[80.0, 60.0]] * 2, dtype=torch.float64))
-    assert seen_by(pts, second).tolist() == [True, True, False, True, False]  # the second looks down −z
-
-
-def _flip():
+def test_a_view_supervises_where_its_submap_saw_the_surface_at_least_as_often_as_the_others():
+    """A render of the wall from a camera at x = 4: its submap's one training camera at the origin saw the
+    left half of it (x < 4); another submap's cameras compete for that half."""
     c2w = torch.eye(4, dtype=torch.float64)
-    c2w[:3, :3] = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
-    return c2w
-
-
-def test_covered_pixels_of_a_render_beside_the_training_view():
-    """A render of a wall at z = 5 from a camera shifted sideways: the part of the wall the training camera
-    at the origin saw is covered, the rest not."""
-    train = _one_camera(torch.eye(4, dtype=torch.float64))
-    c2w = torch.eye(4, dtype=torch.float64)
-    c2w[0, 3] = 4.0  # half the training view's width at z = 5 (which spans x in [-4, 4))
+    c2w[0, 3] = 4.0
     view = PinholeCameras(c2w[None].float(), K[None].float(), 80, 60)
-    cov = covered_pixels(torch.full((60, 80), 5.0), view, train)
+    depth = torch.full((60, 80), 5.0)
     x_world = 4.0 + (torch.arange(80, dtype=torch.float64) + 0.5 - 40) / 50 * 5
-    torch.testing.assert_close(cov[30], x_world < 4.0)
-    assert cov.all(0).sum() == (x_world < 4.0).sum()  # same for every row (the view spans y in [-3, 3))
+    own = _wall_buffers(0.0)
+    alone = best_seen_pixels(depth, view, own, [], 0.1)
+    torch.testing.assert_close(alone[30], x_world < 4.0)
+    assert alone.all(0).sum() == (x_world < 4.0).sum()  # same for every row (the view spans y in [-3, 3))
+    same = Sim3.identity()
+    assert torch.equal(best_seen_pixels(depth, view, own, [(same, _wall_buffers(8.0))], 0.1), alone)  # no rival
+    assert torch.equal(best_seen_pixels(depth, view, own, [(same, _wall_buffers(0.0))], 0.1), alone)  # a tie
+    assert not best_seen_pixels(depth, view, own, [(same, _wall_buffers(0.0, 0.5))], 0.1).any()  # seen twice there
+    # the rival submap's frame is scaled and moved: its cameras, moved alike, see the same
+    T = Sim3(2.0, torch.eye(3, dtype=torch.float64), torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64))
+    moved = _wall_buffers(0.0, 0.5)
+    moved = DepthBuffers(T.apply_to_poses(moved.c2w), moved.K, [d * 2 for d in moved.depth])
+    assert not best_seen_pixels(depth, view, own, [(T, moved)], 0.1).any()
 
 
 def test_training_cameras_of_a_run_in_its_model_frame(tmp_path, monkeypatch):

@@ -117,7 +117,7 @@ def test_training_settings_cpu_and_gpu(capture, tmp_path):
 
 def test_estimate_in_data_frames_composes_the_runs_dataparser_transforms(tmp_path):
     """A .ply source has no dataparser transform: its model-frame estimate is composed with the runs'."""
-    from siren_ns.registration.frames import model_from_data
+    from siren_ns.geometry.frames import model_from_data
 
     runs = {}
     for name, scale, shift in (("src", 0.5, [1.0, 2.0, 3.0]), ("tgt", 2.0, [0.0, -1.0, 0.0])):

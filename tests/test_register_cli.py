@@ -14,7 +14,7 @@ from siren_ns.cli.register import RegisterConfig, RegisterError, run
 from siren_ns.geometry.metrics import rotation_error_deg
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.io import read_map, write_ply
-from siren_ns.registration.frames import in_data_frames, model_from_data
+from siren_ns.geometry.frames import in_data_frames, model_from_data
 from siren_ns.registration.lift import LiftConfig, lift_features
 from siren_ns.registration.pipeline import CoarseConfig
 
@@ -69,6 +69,7 @@ def test_two_maps_register_fuse_and_write_everything(maps, tmp_path):
     dropped = doc["fused"]["duplicates_dropped"]
     assert 0 < dropped < len(pair.source)  # the overlap's duplicates (default dedupe radius)
     assert len(fused) == len(pair.source) + len(pair.target) - dropped and fused.features is not None
+    assert not doc["fused"]["coverage"]["applied"]  # .ply maps carry no training cameras
     run_map = read_map(doc["fused"]["config"])
     assert len(run_map) == len(fused)
     assert (out / "report.md").read_text().count(".png") >= 3
@@ -202,6 +203,10 @@ def test_nerfstudio_runs_as_inputs_report_data_frames_too(maps, tmp_path):
     x = torch.randn(4, 3, dtype=torch.float64)
     assert torch.allclose(T_data.apply(x), T.apply(T_model_data.apply(x)), atol=1e-6 * (1 + T.t.norm().item()))
     assert rotation_error_deg(T.R, pair.T_target_source.R) < 1.0
+    coverage = doc["fused"]["coverage"]  # each run's dataset views are its training cameras
+    assert coverage["applied"] and coverage["cameras"] == {str(a): 2, str(b.parent): 2}
+    kept = len(pair.target) + len(pair.source) - sum(coverage["dropped"].values()) - doc["fused"]["duplicates_dropped"]
+    assert doc["fused"]["gaussians"] == kept
 
 
 def _degenerate_inputs(pair, tmp_path):
@@ -257,7 +262,7 @@ def test_drop_invalid_drops_nan_gaussians(maps, tmp_path):
 
 
 def test_in_model_frames_undoes_in_data_frames():
-    from siren_ns.registration.frames import in_model_frames
+    from siren_ns.geometry.frames import in_model_frames
 
     g = torch.Generator().manual_seed(4)
     extras = [{"dataparser_transforms": {"transform": torch.cat((Sim3.random(g).R, torch.randn(3, 1, generator=g,

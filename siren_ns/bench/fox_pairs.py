@@ -328,7 +328,7 @@ def score(T_est: Sim3, pair: FoxPair) -> dict:
     of T_target_source between the runs' data frames."""
     from siren_ns.geometry.metrics import registration_errors
     from siren_ns.io import read_map
-    from siren_ns.registration.frames import model_from_data
+    from siren_ns.geometry.frames import model_from_data
 
     src, tgt = read_map(pair.source_config), read_map(pair.target_config)
     # the maps' means are in their model frames: bring them to the data frames
@@ -351,7 +351,7 @@ def estimate_in_data_frames(pair_doc: dict, pair: FoxPair) -> Sim3:
     """T_target_source between the runs' data frames from one entry of transform.json's "pairs": its
     T_target_source_data_frames, or (a .ply source has no dataparser transform) its model-frame estimate
     composed with the source run's and target run's dataparser transforms."""
-    from siren_ns.registration.frames import in_data_frames
+    from siren_ns.geometry.frames import in_data_frames
 
     if pair_doc.get("T_target_source_data_frames"):
         return Sim3.from_dict(pair_doc["T_target_source_data_frames"])

@@ -27,7 +27,6 @@ import tyro
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from siren_ns.finetune.coverage import TrainingCameras, training_cameras
 from siren_ns.finetune.dataset import SubmapViews, write_finetune_dataset
 from siren_ns.finetune.prune import dataset_views, prune_checkpoint, view_support
 from siren_ns.finetune.views import ViewPlanConfig, plan_submap_views
@@ -35,7 +34,9 @@ from siren_ns.io import MapReadError, read_map
 from siren_ns.io.atomic import folder_problem
 from siren_ns.io.fused_record import FusedRecord, read_fused_record, write_fused_record
 from siren_ns.io.nerfstudio_run import newest_checkpoint, read_run_config
+from siren_ns.io.training_cameras import map_training_cameras
 from siren_ns.method.run_format import METHOD_NAME
+from siren_ns.render.visibility import DepthBuffers, depth_buffers
 
 PRUNED_START = "pruned-start.ckpt"
 """With --prune: the pruned copy of the fused checkpoint that training starts from, in the new run's folder."""
@@ -69,8 +70,12 @@ class FinetuneConfig:
     mask_min_alpha: float = 0.5
     """A pixel supervises the fused map only where its submap's accumulated opacity reaches this."""
     coverage_masks: bool = True
-    """Also mask each view to the part of its submap that the submap's own training cameras saw (for submaps
-    that are nerfstudio runs whose dataset is still where their config.yml says; .ply submaps: opacity only)."""
+    """Also mask each view to the part of its submap that the submap's own training cameras saw, in at least as
+    many views as any other submap's (depth-tested; for submaps that are nerfstudio runs whose dataset is still
+    where their config.yml says; .ply submaps: opacity only)."""
+    coverage_tolerance: float = 0.1
+    """How far behind a submap's surface, as a fraction of the depth, a point still counts as seen by its
+    cameras (as the fusion's --fusion.coverage-tolerance)."""
     min_coverage: float = 0.01
     """Views whose mask covers less than this fraction of the image are left out."""
     seed: int = 0
@@ -178,19 +183,16 @@ def _read_submaps(config: Path, record: FusedRecord, chosen: list[int], console:
     return maps
 
 
-def _coverage(k: int, path: Path, console: Console) -> Optional[TrainingCameras]:
-    """Submap k's training cameras, or None (a .ply, or a run whose dataset is not found: alpha masks only)."""
-    config = path / "config.yml" if path.is_dir() else path
-    try:
-        cams = training_cameras(config) if config.suffix == ".yml" else None
-    except (OSError, ValueError, KeyError, TypeError) as e:  # a dataset moved or rewritten since training
-        console.print(f"[yellow]submap {k}: its dataset's cameras are unreadable ({type(e).__name__}: {e})")
-        cams = None
+def _coverage(k: int, path: Path, gmap, device, console: Console) -> Optional[DepthBuffers]:
+    """Submap k's depth at its training cameras, or None (a .ply, or a run whose dataset is not found: alpha
+    masks only)."""
+    cams, why = map_training_cameras(path)
     if cams is None:
-        console.print(f"submap {k}: no training cameras found ({path}): its views are masked by its opacity alone")
-    else:
-        console.print(f"submap {k}: views masked to what its {len(cams.c2w)} training cameras saw")
-    return cams
+        console.print(f"{'[yellow]' if 'unreadable' in why else ''}submap {k}: no training cameras ({path}: {why}): "
+                      "its views are masked by its opacity alone")
+        return None
+    console.print(f"submap {k}: views masked to what its {len(cams.c2w)} training cameras saw best")
+    return depth_buffers(gmap, cams.c2w, cams.K, cams.size, device=device)
 
 
 def _new_run_dir(output_dir: Path, experiment: str) -> tuple[Path, str]:
@@ -231,7 +233,8 @@ def run(cfg: FinetuneConfig, console: Optional[Console] = None) -> FinetuneResul
     maps = _read_submaps(config, record, chosen, console)
     submaps = [SubmapViews(k, maps[k], record.submaps[k].T_fused_submap,
                            plan_submap_views(maps[k], cfg.views, cfg.seed + k),
-                           _coverage(k, record.submaps[k].path, console) if cfg.coverage_masks else None)
+                           _coverage(k, record.submaps[k].path, maps[k], device, console) if cfg.coverage_masks
+                           else None)
                for k in chosen]
 
     output_dir = (cfg.output_dir or config.resolve().parent.parent.parent.parent).resolve()
@@ -251,7 +254,8 @@ def run(cfg: FinetuneConfig, console: Optional[Console] = None) -> FinetuneResul
         with Progress(*columns, console=console) as progress:
             task = progress.add_task("render", total=total, n=len(submaps))
             summary = write_finetune_dataset(submaps, staging / "dataset", cfg.mask_min_alpha, cfg.min_coverage,
-                                             device, lambda done, _: progress.update(task, completed=done))
+                                             cfg.coverage_tolerance, device,
+                                             lambda done, _: progress.update(task, completed=done))
         if summary.n_views == 0:
             raise FinetuneError(f"{config}: no view is usable: in each of the {total} views rendered from submaps "
                                 f"{', '.join(map(str, chosen))}, less than {cfg.min_coverage:.1%} of the pixels reach "

@@ -23,14 +23,16 @@ from siren_ns.geometry.sim3 import Sim3
 from siren_ns.io import MapReadError, read_map, write_ply
 from siren_ns.io.atomic import folder_problem, write_json_atomic, write_text_atomic
 from siren_ns.io.fused_record import FusedRecord, Submap, write_fused_record
+from siren_ns.io.training_cameras import map_training_cameras
 from siren_ns.method.run_format import write_nerfstudio_run
 from siren_ns.registration.contest import describe
-from siren_ns.registration.frames import in_data_frames
-from siren_ns.registration.fuse import FuseConfig, fuse
+from siren_ns.geometry.frames import in_data_frames
+from siren_ns.registration.fuse import FuseConfig, best_seen, fuse
 from siren_ns.registration.fine import FineConfig
 from siren_ns.registration.lift import LiftConfig, lift_features
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair, unusable_reason
 from siren_ns.registration.report import overlap_pictures, report_markdown
+from siren_ns.render.visibility import depth_buffers
 from siren_ns.semantics.encoders import package_version
 
 
@@ -188,7 +190,7 @@ def _stage_errors(ground_truth: tuple[str, Sim3], res, source: GaussianMap, targ
     """RE/TE/SE of the coarse and the final transform against the ground truth (in the model frames, where a
     data-frame truth is moved by both runs' dataparser transforms; the errors are the same in either)."""
     from siren_ns.geometry.metrics import registration_errors
-    from siren_ns.registration.frames import in_model_frames
+    from siren_ns.geometry.frames import in_model_frames
 
     frame, T_true = ground_truth
     if frame == "data":
@@ -213,6 +215,32 @@ def _relevancy_fn(encoder_name: str, queries: tuple[str, ...]):
     except EncoderWeightsMissing as e:
         raise RegisterError(str(e)) from None
     return lambda feats, qs: torch.stack([text_relevancy(enc, feats, q) for q in qs]).amax(0)
+
+
+def _best_seen(paths: list[Path], maps: list, results: list, cfg: RegisterConfig, console: Console):
+    """The fusion's coverage rule (FuseConfig.coverage): each map without the Gaussians whose place another
+    map's training cameras saw in more views. -> (maps, what was done, for transform.json)"""
+    if not cfg.fusion.coverage:
+        return maps, {"applied": False, "why": "--fusion.no-coverage"}
+    buffers, cameras = [], {}
+    with console.status("rendering each map's depth at its training cameras (fusion's coverage rule)"):
+        for path, gmap in zip(paths, maps):
+            cams, why = map_training_cameras(path)
+            cameras[str(path)] = len(cams.c2w) if cams is not None else why
+            buffers.append(None if cams is None else depth_buffers(
+                gmap, cams.c2w, cams.K, cams.size, cfg.fusion.coverage_resolution, device=cfg.device))
+    if sum(b is not None for b in buffers) < 2:
+        console.print("fusion: the overlap is decided by the dedupe radius alone (the coverage rule needs the "
+                      "training cameras of two maps: " + "; ".join(f"{p}: {c if isinstance(c, str) else f'{c} cameras'}"
+                                                               for p, c in cameras.items()) + ")")
+        return maps, {"applied": False, "why": "training cameras of fewer than two maps", "cameras": cameras}
+    T_ref = [Sim3.identity()] + [r.T_target_source for r in results]
+    keep = best_seen(maps, T_ref, buffers, cfg.fusion.coverage_tolerance)
+    dropped = {str(p): int((~k).sum()) for p, k in zip(paths, keep)}
+    console.print("fusion: each place kept from the map whose training cameras saw it in more views; dropped "
+                  + ", ".join(f"{n:,} of {len(m):,} from {p}" for (p, n), m in zip(dropped.items(), maps)))
+    return [m.select(torch.nonzero(k).squeeze(-1)) for m, k in zip(maps, keep)], {
+        "applied": True, "cameras": cameras, "dropped": dropped, "tolerance": cfg.fusion.coverage_tolerance}
 
 
 def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
@@ -284,8 +312,9 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
                                 f"(--force writes it anyway)")
         results.append(res)
 
-    fused, duplicates = target, 0
-    for source, res in zip(maps[1:], results):
+    kept, coverage = _best_seen(paths, maps, results, cfg, console)
+    fused, duplicates = kept[0], 0
+    for source, res in zip(kept[1:], results):
         fused, dropped = fuse(fused, source, res.T_target_source, cfg.fusion)
         duplicates += dropped
     fused = replace(fused, source=f"fused({', '.join(str(p) for p in paths)})")
@@ -323,7 +352,8 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
                               len(m), str(p)) for k, (p, m) in enumerate(zip(paths, maps))]
             record = write_fused_record(FusedRecord(submaps, 0, cfg.drop_invalid, (out / "transform.json").resolve()),
                                         run_dir)
-        fused_info = {"gaussians": len(fused), "duplicates_dropped": duplicates, "config": str(config),
+        fused_info = {"gaussians": len(fused), "duplicates_dropped": duplicates, "coverage": coverage,
+                      "config": str(config),
                       "ply": str(out / "fused.ply"), "record": str(record)}
         doc = {
             "siren_ns_version": package_version("siren-ns"),

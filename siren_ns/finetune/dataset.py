@@ -7,7 +7,8 @@ and turns it, but the camera sees the same image. Per view (name `s<k>_<view>`, 
     images/s1_0007.png   RGBA, straight alpha: the submap's colour where it draws and its accumulated opacity,
                          so that nerfstudio composites it over the model's background as the model renders
     masks/s1_0007.png    nerfstudio's per-image mask: 255 where the submap's alpha ≥ mask_min_alpha (and,
-                         given its training cameras, where they saw the pixel's surface point); only
+                         given its training cameras, where they saw the pixel's surface point, in at least
+                         as many views as any other submap's cameras: `coverage.best_seen_pixels`); only
                          those pixels supervise the fused map (one map's floaters do not overwrite another's
                          good region, and where a submap shows nothing it says nothing)
     depths/s1_0007.npy   float32 [H, W] expected camera-z depth in the fused frame's units (0: nothing drawn)
@@ -25,13 +26,14 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
-from siren_ns.finetune.coverage import TrainingCameras, covered_pixels
+from siren_ns.finetune.coverage import best_seen_pixels
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.images import save_mask_png, save_png
 from siren_ns.io.atomic import atomic_path
 from siren_ns.io.nerfstudio_dataset import frame_entry, write_transforms
 from siren_ns.render import PinholeCameras, render_map
+from siren_ns.render.visibility import DepthBuffers
 
 
 @dataclass
@@ -46,9 +48,10 @@ class SubmapViews:
     """The submap's model coordinates -> the fused map's."""
     cameras: PinholeCameras
     """Views to render, camera-to-world in the submap's frame (OpenCV axes)."""
-    coverage: Optional[TrainingCameras] = None
-    """The submap's own training cameras (its frame): when given, a pixel supervises only where they saw its
-    surface point too."""
+    coverage: Optional[DepthBuffers] = None
+    """The submap's depth rendered at its own training cameras (its frame): when given, a pixel supervises only
+    where they saw its surface point, and in at least as many views as the cameras of each other submap that
+    has them."""
 
 
 @dataclass
@@ -84,12 +87,14 @@ def write_finetune_dataset(
     out_dir,
     mask_min_alpha: float = 0.5,
     min_coverage: float = 0.01,
+    coverage_tolerance: float = 0.1,
     device="cpu",
     progress: Optional[Callable[[int, int], None]] = None,
 ) -> DatasetSummary:
     """Render every submap's cameras from that submap alone and write them as one nerfstudio dataset in
     OUT_DIR, poses in the fused frame. Views whose mask covers less than `min_coverage` of the image are left
-    out. progress(done, total) is called after each view. -> what was written (no transforms.json is written,
+    out. coverage_tolerance: how far behind a submap's surface a point still counts as seen by its cameras
+    (fraction of the depth). progress(done, total) is called after each view. -> what was written (no transforms.json is written,
     and `transforms` names where it would be, when no view is usable)"""
     out_dir = Path(out_dir)
     for sub in ("images", "masks", "depths"):
@@ -100,12 +105,14 @@ def write_finetune_dataset(
     for sub in submaps:
         gmap = sub.gmap.to(device)
         c2w_fused = sub.T_fused_submap.apply_to_poses(sub.cameras.c2w.double())
+        others = [(o.T_fused_submap.inverse() @ sub.T_fused_submap, o.coverage) for o in submaps
+                  if o is not sub and o.coverage is not None]
         written = dropped = 0
         for j in range(len(sub.cameras)):
             rgba, alpha, depth = render_view(gmap, sub.cameras[j], device)
             mask = alpha >= mask_min_alpha
             if sub.coverage is not None:
-                mask &= covered_pixels(depth, sub.cameras[j], sub.coverage)
+                mask &= best_seen_pixels(depth, sub.cameras[j], sub.coverage, others, coverage_tolerance)
             coverage = mask.float().mean().item()
             done += 1
             if coverage < min_coverage:

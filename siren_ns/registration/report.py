@@ -91,5 +91,12 @@ def report_markdown(title: str, pairs: list[dict], fused_info: dict) -> str:
         lines += ["", "| " + " | ".join(labels) + " |", "|" + "---|" * len(labels),
                   "| " + " | ".join(f"![{x}]({x})" for x in p["pictures"]) + " |", ""]
     lines += ["## Fused map", "", f"- {fused_info['gaussians']:,} Gaussians", f"- nerfstudio run: `{fused_info['config']}`",
-              f"- .ply: `{fused_info['ply']}`", ""]
+              f"- .ply: `{fused_info['ply']}`"]
+    cov = fused_info.get("coverage") or {}
+    if cov.get("applied"):
+        lines.append("- overlap kept from the map whose training cameras saw it in more views; dropped: "
+                     + ", ".join(f"{n:,} from `{p}`" for p, n in cov["dropped"].items()))
+    if fused_info.get("duplicates_dropped"):
+        lines.append(f"- {fused_info['duplicates_dropped']:,} Gaussians dropped as duplicates (dedupe radius)")
+    lines.append("")
     return "\n".join(lines)
