@@ -1,0 +1,85 @@
+#!/usr/bin/env python
+"""nerfstudio's stock splatfacto, trained on a CPU and exported by `ns-export gaussian-splat`: plain 3DGS
+.ply maps made by another trainer's code (its random initialisation, pose normalisation, densification and
+exporter), for machines without a GPU. Only the rasterizer differs: siren_ns's pure-torch one (gsplat's rules,
+tests/test_gpu_parity.py) stands in for gsplat's CUDA kernels, and splatfacto's one `.cuda()` call is made a
+no-op. On a GPU, use ns-train splatfacto itself (scripts/device_splatfacto_plys.sh).
+
+    .venv/bin/python scripts/train_splatfacto_cpu.py DATA OUT [--steps 1000] [--downscale 8]
+
+Writes OUT/splatfacto/splatfacto/run/config.yml (the run) and OUT/splat.ply (the export).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+os.environ.setdefault("TORCHDYNAMO_DISABLE", "1")  # splatfacto torch.compiles get_viewmat; no compiler here
+
+import torch  # noqa: E402
+import tyro  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+@dataclass
+class Args:
+    data: tyro.conf.Positional[Path]
+    """A nerfstudio dataset (transforms.json and images)."""
+    out: tyro.conf.Positional[Path]
+    """Output folder: run/ and splat.ply."""
+    steps: int = 1000
+    """Training iterations (splatfacto's densification starts at 500)."""
+    downscale: int = 8
+    """nerfstudio-data --downscale-factor (images_8 at 8)."""
+    seed: int = 42
+    """machine.seed."""
+
+
+def gsplat_on_cpu(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near_plane=0.01,
+                  far_plane=1e10, sh_degree=None, render_mode="RGB", absgrad=False, rasterize_mode="classic",
+                  backgrounds=None, **_unused):
+    """gsplat.rasterization's signature and outputs (RGB or RGB+ED, alphas, info), computed by siren_ns.render."""
+    from siren_ns.render import rasterize
+
+    out = rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree=sh_degree,
+                    backgrounds=backgrounds, absgrad=absgrad, antialiased=rasterize_mode == "antialiased",
+                    near_plane=near_plane, far_plane=far_plane, backend="torch")
+    if render_mode == "RGB":
+        render = out.rgb
+    elif render_mode == "RGB+ED":
+        render = torch.cat((out.rgb, out.depth), -1)
+    else:
+        raise ValueError(f"render_mode {render_mode!r} is not supported on the CPU")
+    return render, out.alpha, out.info
+
+
+def main(args: Args) -> None:
+    import nerfstudio.models.splatfacto as splatfacto
+    from nerfstudio.scripts import exporter, train
+
+    from siren_ns.method.model import _no_lpips_download
+
+    if torch.cuda.is_available():
+        raise SystemExit("CUDA is available: train with ns-train splatfacto itself")
+    splatfacto.rasterization = gsplat_on_cpu
+    torch.Tensor.cuda = lambda self, *a, **k: self  # splatfacto moves its intrinsics with .cuda()
+    sys.argv = ["ns-train", "splatfacto", "--data", str(args.data), "--output-dir", str(args.out),
+                "--experiment-name", "splatfacto", "--timestamp", "run", "--max-num-iterations", str(args.steps),
+                "--machine.device-type", "cpu", "--machine.seed", str(args.seed), "--vis", "tensorboard",
+                "--steps-per-save", str(args.steps), "--steps-per-eval-image", "0", "--steps-per-eval-batch", "0",
+                "--steps-per-eval-all-images", "0",  # no eval: it needs LPIPS
+                "nerfstudio-data", "--downscale-factor", str(args.downscale)]
+    config = args.out / "splatfacto" / "splatfacto" / "run" / "config.yml"
+    with _no_lpips_download():  # building the model (training, export) would fetch LPIPS's weights
+        train.entrypoint()
+        sys.argv = ["ns-export", "gaussian-splat", "--load-config", str(config), "--output-dir", str(args.out)]
+        exporter.entrypoint()
+    print(f"wrote {config} and {args.out / 'splat.ply'}")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
