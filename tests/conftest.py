@@ -25,6 +25,18 @@ def random_map(n: int, sh_degree: int = 3, n_features: int = 0, seed: int = 0, s
     )
 
 
+def wall_map(x0, x1, y0, y1, z, step=0.1) -> GaussianMap:
+    """Opaque flat Gaussians tiling the rectangle [x0, x1] × [y0, y1] at depth z."""
+    xs, ys = torch.arange(x0, x1 + 1e-9, step), torch.arange(y0, y1 + 1e-9, step)
+    gx, gy = torch.meshgrid(xs, ys, indexing="ij")
+    means = torch.stack((gx.flatten(), gy.flatten(), torch.full((gx.numel(),), z)), -1).float()
+    n = len(means)
+    return GaussianMap(
+        means=means, quats=torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+        log_scales=torch.log(torch.tensor([[step, step, step / 10]])).repeat(n, 1),
+        opacity_logits=torch.full((n, 1), 6.0), sh_dc=torch.zeros(n, 3), sh_rest=torch.zeros(n, 0, 3))
+
+
 @pytest.fixture
 def small_cameras():
     return orbit_cameras(torch.zeros(3), 2.5, 3, width=37, height=29, fov_x_deg=50)

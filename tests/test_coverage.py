@@ -67,3 +67,46 @@ def test_training_cameras_of_a_run_in_its_model_frame(tmp_path, monkeypatch):
     assert cams.size.tolist() == [[80.0, 60.0]] and cams.K[0, 0, 2].item() == 40
     (run / "config.yml").write_text("method_name: semantic-splatfacto\ndata: elsewhere\n")
     assert training_cameras(run / "config.yml") is None
+
+
+def test_each_submaps_views_are_masked_to_the_places_its_cameras_saw_best(tmp_path):
+    """Two submaps of one scene of two patches: robot 0's cameras looked at the left patch three times and at the
+    right one once, robot 1's (whose map is in its own, scaled and moved frame) the other way round. A view of
+    each submap that sees both patches supervises only the patch its robot saw more often."""
+    import cv2
+
+    from siren_ns.finetune.dataset import SubmapViews, write_finetune_dataset
+    from siren_ns.gaussians import GaussianMap
+    from siren_ns.render.visibility import depth_buffers
+
+    from conftest import wall_map
+
+    scene = GaussianMap.concat([wall_map(-4.5, -2.5, -1, 1, 6.0), wall_map(2.5, 4.5, -1, 1, 6.0)])
+    up = torch.tensor([0.0, 1, 0], dtype=torch.float64)
+
+    def cams_at(x, n):
+        eyes = torch.tensor([[x + dx, 0.0, 0.0] for dx in (-0.5, 0.0, 0.5)[:n]], dtype=torch.float64)
+        return look_at(eyes, torch.tensor([[x, 0.0, 6.0]], dtype=torch.float64).expand(n, 3), up)
+
+    T_1_fused = Sim3(0.5, torch.linalg.matrix_exp(torch.tensor([[0, -0.3, 0.2], [0.3, 0, -0.1], [-0.2, 0.1, 0]],
+                                                                  dtype=torch.float64)),
+                     torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64))
+    sizes = torch.tensor([[80.0, 60.0]] * 4, dtype=torch.float64)
+    map1 = scene.transformed(T_1_fused)
+    buffers = [depth_buffers(scene, torch.cat((cams_at(-3.5, 3), cams_at(3.5, 1))), K.repeat(4, 1, 1), sizes),
+               depth_buffers(map1, T_1_fused.apply_to_poses(torch.cat((cams_at(3.5, 3), cams_at(-3.5, 1)))),
+                             K.repeat(4, 1, 1), sizes)]
+    view = look_at(torch.tensor([[0.0, 0, -3]], dtype=torch.float64), torch.tensor([[0.0, 0, 6]], dtype=torch.float64),
+                   up)  # both patches in sight
+    subs = [SubmapViews(0, scene, Sim3.identity(), PinholeCameras(view.float(), K[None].float(), 80, 60), buffers[0]),
+            SubmapViews(1, map1, T_1_fused.inverse(),
+                        PinholeCameras(T_1_fused.apply_to_poses(view).float(), K[None].float(), 80, 60), buffers[1])]
+    write_finetune_dataset(subs, tmp_path)
+    # the patches' centres in the view's pixels
+    local = (torch.tensor([[-3.5, 0, 6], [3.5, 0, 6]], dtype=torch.float64) - view[0, :3, 3]) @ view[0, :3, :3]
+    uv = (local @ K.T)[:, :2] / local[:, 2:]
+    (u_left, v_left), (u_right, v_right) = uv.round().long().tolist()
+    for k, (own_u, other_u) in enumerate(((u_left, u_right), (u_right, u_left))):
+        mask = cv2.imread(str(tmp_path / "masks" / f"s{k}_0000.png"), cv2.IMREAD_GRAYSCALE)
+        assert (mask[v_left - 2:v_left + 3, own_u - 3:own_u + 4] == 255).all()
+        assert (mask[v_left - 2:v_left + 3, other_u - 3:other_u + 4] == 0).all()

@@ -10,20 +10,10 @@ from siren_ns.registration.fuse import best_seen
 from siren_ns.render.cameras import look_at
 from siren_ns.render.visibility import DepthBuffers, depth_buffers, views_seeing
 
+from conftest import wall_map
+
 K = torch.tensor([[50.0, 0, 40], [0, 50.0, 30], [0, 0, 1]], dtype=torch.float64)
 SIZE = torch.tensor([[80.0, 60.0]], dtype=torch.float64)
-
-
-def _wall(x0, x1, y0, y1, z, step=0.1) -> GaussianMap:
-    """Opaque flat Gaussians tiling the rectangle [x0, x1] × [y0, y1] at depth z."""
-    xs, ys = torch.arange(x0, x1 + 1e-9, step), torch.arange(y0, y1 + 1e-9, step)
-    gx, gy = torch.meshgrid(xs, ys, indexing="ij")
-    means = torch.stack((gx.flatten(), gy.flatten(), torch.full((gx.numel(),), z)), -1).float()
-    n = len(means)
-    return GaussianMap(
-        means=means, quats=torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
-        log_scales=torch.log(torch.tensor([[step, step, step / 10]])).repeat(n, 1),
-        opacity_logits=torch.full((n, 1), 6.0), sh_dc=torch.zeros(n, 3), sh_rest=torch.zeros(n, 0, 3))
 
 
 def _reference_views_seeing(points, buffers: DepthBuffers, tolerance):
@@ -44,7 +34,7 @@ def _reference_views_seeing(points, buffers: DepthBuffers, tolerance):
 
 
 def test_a_wall_hides_what_lies_behind_it_from_one_side_only():
-    wall = _wall(-6, 6, -5, 5, 5.0)
+    wall = wall_map(-6, 6, -5, 5, 5.0)
     front = torch.eye(4, dtype=torch.float64)  # at the origin, looking down +z
     back = look_at(torch.tensor([[0.0, 0, 10]], dtype=torch.float64), torch.tensor([[0.0, 0, 5]], dtype=torch.float64),
                    torch.tensor([0.0, 1, 0], dtype=torch.float64))[0]  # looking back down −z
@@ -61,7 +51,7 @@ def test_a_wall_hides_what_lies_behind_it_from_one_side_only():
 def test_each_place_is_kept_from_the_map_whose_cameras_saw_it():
     # Two patches of one scene; robot 0 looked at the left one, robot 1 at the right one, and each map also
     # holds a copy of the other's patch. Map 1 is given in its own frame (scaled, turned, moved).
-    left, right = _wall(-4.5, -2.5, -1, 1, 6.0), _wall(2.5, 4.5, -1, 1, 6.0)
+    left, right = wall_map(-4.5, -2.5, -1, 1, 6.0), wall_map(2.5, 4.5, -1, 1, 6.0)
     up = torch.tensor([0.0, 1, 0], dtype=torch.float64)
 
     def cams_at(x):
