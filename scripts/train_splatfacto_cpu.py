@@ -5,9 +5,12 @@ exporter), for machines without a GPU. Only the rasterizer differs: siren_ns's p
 tests/test_gpu_parity.py) stands in for gsplat's CUDA kernels, and splatfacto's one `.cuda()` call is made a
 no-op. On a GPU, use ns-train splatfacto itself (scripts/device_splatfacto_plys.sh).
 
-    .venv/bin/python scripts/train_splatfacto_cpu.py DATA OUT [--steps 1000] [--downscale 8]
+    .venv/bin/python scripts/train_splatfacto_cpu.py DATA OUT [--steps 1000] [--downscale 8] [--seed-points]
 
-Writes OUT/splatfacto/splatfacto/run/config.yml (the run) and OUT/splat.ply (the export).
+Writes OUT/splatfacto/splatfacto/run/config.yml (the run) and OUT/splat.ply (the export). With --seed-points,
+splatfacto starts from points triangulated from DATA's own photos and poses (siren_ns.method.triangulate),
+as it would from COLMAP's: they go into a copy of DATA's transforms.json under OUT/data ("ply_file_path"),
+the images linked, DATA untouched.
 """
 
 from __future__ import annotations
@@ -37,6 +40,36 @@ class Args:
     """nerfstudio-data --downscale-factor (images_8 at 8)."""
     seed: int = 42
     """machine.seed."""
+    seed_points: bool = False
+    """Initialise from points triangulated from the photos (known poses) instead of splatfacto's random ones."""
+
+
+def with_seed_points(data: Path, out: Path) -> Path:
+    """OUT/data: DATA's transforms.json plus "ply_file_path" to points triangulated from its photos; image
+    folders linked. -> the new data folder"""
+    import json
+
+    import numpy as np
+
+    from siren_ns.io.nerfstudio_dataset import frame_pinhole, write_point_cloud_ply
+    from siren_ns.method.triangulate import TriangulationConfig, load_views, triangulate_views
+
+    meta = json.loads((data / "transforms.json").read_text(encoding="utf-8"))
+    c2w, K, sizes = zip(*(frame_pinhole(f, meta) for f in meta["frames"]))
+    dist = np.array([[meta.get(k, 0.0) for k in ("k1", "k2", "p1", "p2", "k3")]] * len(c2w))
+    views = load_views([data / f["file_path"] for f in meta["frames"]], torch.stack(K).numpy(), sizes,
+                       torch.stack(c2w).numpy(), dist, TriangulationConfig().max_image_side)
+    result = triangulate_views(views, TriangulationConfig())
+    new = out / "data"
+    new.mkdir(parents=True, exist_ok=True)
+    for child in data.iterdir():
+        if child.is_dir() and not (new / child.name).exists():
+            (new / child.name).symlink_to(child.resolve())
+    write_point_cloud_ply(new / "sparse_pc.ply", torch.from_numpy(result.points).float(),
+                          torch.from_numpy(result.colors).float() / 255)
+    (new / "transforms.json").write_text(json.dumps({**meta, "ply_file_path": "sparse_pc.ply"}, indent=2))
+    print(f"{len(result.points):,} seed points triangulated from {len(c2w)} photos")
+    return new
 
 
 def gsplat_on_cpu(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near_plane=0.01,
@@ -67,7 +100,8 @@ def main(args: Args) -> None:
         raise SystemExit("CUDA is available: train with ns-train splatfacto itself")
     splatfacto.rasterization = gsplat_on_cpu
     torch.Tensor.cuda = lambda self, *a, **k: self  # splatfacto moves its intrinsics with .cuda()
-    sys.argv = ["ns-train", "splatfacto", "--data", str(args.data), "--output-dir", str(args.out),
+    data = with_seed_points(args.data, args.out) if args.seed_points else args.data
+    sys.argv = ["ns-train", "splatfacto", "--data", str(data), "--output-dir", str(args.out),
                 "--experiment-name", "splatfacto", "--timestamp", "run", "--max-num-iterations", str(args.steps),
                 "--machine.device-type", "cpu", "--machine.seed", str(args.seed), "--vis", "tensorboard",
                 "--steps-per-save", str(args.steps), "--steps-per-eval-image", "0", "--steps-per-eval-batch", "0",
