@@ -94,8 +94,8 @@ def write_finetune_dataset(
     """Render every submap's cameras from that submap alone and write them as one nerfstudio dataset in
     OUT_DIR, poses in the fused frame. Views whose mask covers less than `min_coverage` of the image are left
     out. coverage_tolerance: how far behind a submap's surface a point still counts as seen by its cameras
-    (fraction of the depth). progress(done, total) is called after each view. -> what was written (no transforms.json is written,
-    and `transforms` names where it would be, when no view is usable)"""
+    (fraction of the depth). progress(done, total) is called after each view. -> what was written (no
+    transforms.json is written, and `transforms` names where it would be, when no view is usable)"""
     out_dir = Path(out_dir)
     for sub in ("images", "masks", "depths"):
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
