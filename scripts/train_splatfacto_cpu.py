@@ -16,6 +16,7 @@ the images linked, DATA untouched.
 from __future__ import annotations
 
 import os
+import shlex
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +43,8 @@ class Args:
     """machine.seed."""
     seed_points: bool = False
     """Initialise from points triangulated from the photos (known poses) instead of splatfacto's random ones."""
+    train_args: str = ""
+    """More ns-train options, as one string (e.g. "--pipeline.model.use-absgrad False")."""
 
 
 def with_seed_points(data: Path, out: Path) -> Path:
@@ -106,7 +109,7 @@ def main(args: Args) -> None:
                 "--machine.device-type", "cpu", "--machine.seed", str(args.seed), "--vis", "tensorboard",
                 "--steps-per-save", str(args.steps), "--steps-per-eval-image", "0", "--steps-per-eval-batch", "0",
                 "--steps-per-eval-all-images", "0",  # no eval: it needs LPIPS
-                "nerfstudio-data", "--downscale-factor", str(args.downscale)]
+                *shlex.split(args.train_args), "nerfstudio-data", "--downscale-factor", str(args.downscale)]
     config = args.out / "splatfacto" / "splatfacto" / "run" / "config.yml"
     with _no_lpips_download():  # building the model (training, export) would fetch LPIPS's weights
         train.entrypoint()
