@@ -54,6 +54,7 @@ def with_seed_points(data: Path, out: Path) -> Path:
 
     import numpy as np
 
+    from siren_ns.io.atomic import write_text_atomic
     from siren_ns.io.nerfstudio_dataset import frame_pinhole, write_point_cloud_ply
     from siren_ns.method.triangulate import TriangulationConfig, load_views, triangulate_views
 
@@ -70,7 +71,7 @@ def with_seed_points(data: Path, out: Path) -> Path:
             (new / child.name).symlink_to(child.resolve())
     write_point_cloud_ply(new / "sparse_pc.ply", torch.from_numpy(result.points).float(),
                           torch.from_numpy(result.colors).float() / 255)
-    (new / "transforms.json").write_text(json.dumps({**meta, "ply_file_path": "sparse_pc.ply"}, indent=2))
+    write_text_atomic(new / "transforms.json", json.dumps({**meta, "ply_file_path": "sparse_pc.ply"}, indent=2))
     print(f"{len(result.points):,} seed points triangulated from {len(c2w)} photos")
     return new
 

@@ -10,7 +10,7 @@ from torch import Tensor
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.render import PinholeCameras
 from siren_ns.render.cameras import surface_points
-from siren_ns.render.visibility import DepthBuffers, views_seeing
+from siren_ns.render.visibility import DepthBuffers, seen_most_by_own
 
 
 def best_seen_pixels(depth: Tensor, camera: PinholeCameras, own: DepthBuffers,
@@ -19,8 +19,5 @@ def best_seen_pixels(depth: Tensor, camera: PinholeCameras, own: DepthBuffers,
     surface point the submap's own training cameras saw (`own`, their depth renders), in at least as many
     views as each other submap's cameras did. others: (T_other_submap, that submap's buffers)."""
     X = surface_points(depth.cpu()[None], camera)[0].reshape(-1, 3)
-    n = views_seeing(X, own, tolerance)
-    ok = n > 0
-    for T_other_submap, buffers in others:
-        ok &= n >= views_seeing(T_other_submap.apply(X), buffers, tolerance)
-    return ok.reshape(depth.shape)
+    n, ok = seen_most_by_own(X, own, others, tolerance)
+    return (ok & (n > 0)).reshape(depth.shape)

@@ -10,7 +10,7 @@ from torch import Tensor
 
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
-from siren_ns.render.visibility import DepthBuffers, views_seeing
+from siren_ns.render.visibility import DepthBuffers, seen_most_by_own
 
 
 @dataclass
@@ -45,15 +45,12 @@ def best_seen(maps: Sequence[GaussianMap], T_ref_map: Sequence[Sim3], buffers: S
     """
     keep = []
     for k, m in enumerate(maps):
-        others = [j for j in range(len(maps)) if j != k and buffers[j] is not None]
+        others = [(T_ref_map[j].inverse() @ T_ref_map[k], buffers[j]) for j in range(len(maps))
+                  if j != k and buffers[j] is not None]
         if buffers[k] is None or not others:
             keep.append(torch.ones(len(m), dtype=torch.bool))
-            continue
-        own = views_seeing(m.means, buffers[k], tolerance)
-        in_ref = T_ref_map[k].apply(m.means.detach().double().cpu())
-        other = torch.stack([views_seeing(T_ref_map[j].inverse().apply(in_ref), buffers[j], tolerance)
-                             for j in others]).amax(0)
-        keep.append(other <= own)
+        else:
+            keep.append(seen_most_by_own(m.means, buffers[k], others, tolerance)[1])
     return keep
 
 

@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from siren_ns.gaussians import GaussianMap
+from siren_ns.geometry.sim3 import Sim3
 from siren_ns.render.cameras import PinholeCameras
 from siren_ns.render.rasterize import render_map
 
@@ -24,9 +25,6 @@ class DepthBuffers:
     depth: list[Tensor]
     """C tensors [h_c, w_c]: camera-z depth of the map's surface, +inf where the map draws less than
     `min_alpha` (the camera saw through)."""
-
-    def __len__(self) -> int:
-        return len(self.depth)
 
 
 def depth_buffers(gmap: GaussianMap, c2w: Tensor, K: Tensor, sizes: Tensor, max_side: int = 240,
@@ -73,3 +71,18 @@ def views_seeing(points: Tensor, buffers: DepthBuffers, tolerance: float) -> Ten
         v = uv[:, 1].clamp(0, h - 1).long()
         n += (inside & (z <= depth.double()[v, u] * (1 + tolerance))).long()
     return n
+
+
+def seen_most_by_own(points: Tensor, own: DepthBuffers, others: list[tuple[Sim3, DepthBuffers]],
+                     tolerance: float) -> tuple[Tensor, Tensor]:
+    """Whether one map's cameras saw each point in at least as many views as each other map's cameras did.
+
+    points: [P, 3] in the frame of `own`; others: (T_other_own, that map's buffers in its frame).
+    -> (views of `own` seeing each point [P] int64, [P] bool)
+    """
+    n = views_seeing(points, own, tolerance)
+    ok = torch.ones(len(n), dtype=torch.bool)
+    x = points.detach().double().cpu()
+    for T_other_own, buffers in others:
+        ok &= n >= views_seeing(T_other_own.apply(x), buffers, tolerance)
+    return n, ok
