@@ -209,6 +209,25 @@ def test_nerfstudio_runs_as_inputs_report_data_frames_too(maps, tmp_path):
     assert doc["fused"]["gaussians"] == kept
 
 
+def test_3dgs_output_folders_bring_their_cameras_to_the_fusion(maps, tmp_path):
+    from siren_ns.render.cameras import orbit_cameras
+
+    from test_cameras_json import write_cameras_json
+
+    _, pair = maps
+    paths = {}
+    for name, gmap, n in (("a", pair.target, 3), ("b", pair.source, 2)):
+        ply = tmp_path / name / "point_cloud" / "iteration_7000" / "point_cloud.ply"
+        write_ply(gmap, ply)
+        radius = 2.5 * float(gmap.means.std(0).norm())
+        write_cameras_json(tmp_path / name / "cameras.json", orbit_cameras(gmap.means.mean(0), radius, n, 80, 60).c2w)
+        paths[name] = ply
+    doc = run(_semantic_cfg(tmp_path / "out", source=paths["b"], target=paths["a"]))
+    coverage = doc["fused"]["coverage"]
+    assert coverage["applied"] and coverage["cameras"] == {str(paths["a"]): 3, str(paths["b"]): 2}
+    assert sum(coverage["dropped"].values()) > 0
+
+
 def _degenerate_inputs(pair, tmp_path):
     """Inputs that once ended in tracebacks deep inside: each must end in a one-line refusal (or a result)."""
     one = pair.target.select(torch.tensor([0]))

@@ -184,8 +184,8 @@ def _read_submaps(config: Path, record: FusedRecord, chosen: list[int], console:
 
 
 def _coverage(k: int, path: Path, gmap, device, console: Console) -> Optional[DepthBuffers]:
-    """Submap k's depth at its training cameras, or None (a .ply, or a run whose dataset is not found: alpha
-    masks only)."""
+    """Submap k's depth at its training cameras, or None (a map file without cameras.json, or a run whose dataset is
+    not found: alpha masks only)."""
     cams, why = map_training_cameras(path)
     if cams is None:
         console.print(f"{'[yellow]' if 'unreadable' in why else ''}submap {k}: no training cameras ({path}: {why}): "
