@@ -1,11 +1,12 @@
 #!/usr/bin/env python
 """nerfstudio's stock splatfacto, trained on a CPU and exported by `ns-export gaussian-splat`: plain 3DGS
-.ply maps made by another trainer's code (its random initialisation, pose normalisation, densification and
-exporter), for machines without a GPU. Only the rasterizer differs: siren_ns's pure-torch one (gsplat's rules,
-tests/test_gpu_parity.py) stands in for gsplat's CUDA kernels, and splatfacto's one `.cuda()` call is made a
-no-op. On a GPU, use ns-train splatfacto itself (scripts/device_splatfacto_plys.sh).
+.ply maps made by another trainer's code (its initialisation, pose normalisation, densification and exporter),
+for machines without a GPU. siren_ns's pure-torch rasterizer (gsplat's rules, tests/test_gpu_parity.py) stands
+in for gsplat's CUDA kernels, splatfacto's one `.cuda()` call is made a no-op, and one default changes for the
+small images a CPU can train on: no downscaled warm-up (--num-downscales). On a GPU, use ns-train splatfacto
+itself (scripts/device_splatfacto_plys.sh).
 
-    .venv/bin/python scripts/train_splatfacto_cpu.py DATA OUT [--steps 1000] [--downscale 8] [--seed-points]
+    .venv/bin/python scripts/train_splatfacto_cpu.py DATA OUT [--steps 1000] [--downscale 8] [--num-downscales 0] [--seed-points]
 
 Writes OUT/splatfacto/splatfacto/run/config.yml (the run) and OUT/splat.ply (the export). With --seed-points,
 splatfacto starts from points triangulated from DATA's own photos and poses (siren_ns.method.triangulate),
@@ -41,6 +42,12 @@ class Args:
     """nerfstudio-data --downscale-factor (images_8 at 8)."""
     seed: int = 42
     """machine.seed."""
+    num_downscales: int = 0
+    """splatfacto's --pipeline.model.num-downscales: train at 1/2^n of the images' size for its first 3000·n
+    steps. Its default, 2, is meant for full-size photos; at images_8 (135×240) it trains at 34×60 pixels,
+    where its screen-size split (every Gaussian over 5 % of the image, i.e. 3 pixels, is split every 100
+    steps) fills the map with Gaussians that render as noise at the images' own size (train-view PSNR
+    16.3 dB at 1000 steps, against 27.8 dB at 0)."""
     seed_points: bool = False
     """Initialise from points triangulated from the photos (known poses) instead of splatfacto's random ones."""
     train_args: str = ""
@@ -110,7 +117,7 @@ def main(args: Args) -> None:
                 "--machine.device-type", "cpu", "--machine.seed", str(args.seed), "--vis", "tensorboard",
                 "--steps-per-save", str(args.steps), "--steps-per-eval-image", "0", "--steps-per-eval-batch", "0",
                 "--steps-per-eval-all-images", "0",  # no eval: it needs LPIPS
-                *shlex.split(args.train_args), "nerfstudio-data", "--downscale-factor", str(args.downscale)]
+                "--pipeline.model.num-downscales", str(args.num_downscales), *shlex.split(args.train_args), "nerfstudio-data", "--downscale-factor", str(args.downscale)]
     config = args.out / "splatfacto" / "splatfacto" / "run" / "config.yml"
     with _no_lpips_download():  # building the model (training, export) would fetch LPIPS's weights
         train.entrypoint()

@@ -254,6 +254,28 @@ def test_maps_far_from_the_origin_register_as_well_as_near_it():
     assert off < 0.01 * pair.target.robust_extent()
 
 
+@pytest.mark.parametrize("agreement,confirmed,trusted", [(0.2, True, True), (0.1, True, False), (0.2, False, False)])
+def test_local_support_is_trusted_only_when_the_fine_stage_vouches_for_it(monkeypatch, agreement, confirmed, trusted):
+    """A correct result whose support covers less of the matched voxels than `min_coverage_fraction` (raised here
+    above what any pair reaches) is trusted when the fine stage confirms it with enough agreeing pixels."""
+    from siren_ns.registration import fine as F
+
+    def stub(source, target, T, cfg, progress):
+        return F.FineResult(T, False, confirmed, "stub", {}, [], 0.1, 0.1, {}, render_agreement=agreement)
+
+    monkeypatch.setattr(F, "refine", stub)
+    pair = _small("easy", 0)
+    cfg = CoarseConfig(route="semantic", min_coverage_fraction=1.01)  # no support is enough alone
+    res = register_pair(pair.source, pair.target, cfg, fine=F.FineConfig())
+    assert res.trusted == trusted and res.fine["vouched_for_local_support"] == trusted, res.reason
+    assert ("but the fine stage confirms it" in res.reason) == trusted
+    assert rotation_error_deg(res.T_target_source.R, pair.T_target_source.R) < 1.0
+    if trusted:
+        assert not register_pair(pair.source, pair.target, cfg).trusted  # no fine stage, no voucher
+        floor = dataclasses.replace(cfg, confirmed_min_coverage_fraction=1.005)  # support under the floor too
+        assert not register_pair(pair.source, pair.target, floor, fine=F.FineConfig()).trusted
+
+
 def test_disjoint_maps_are_not_trusted():
     pair = _small("easy", 0, overlap=0.0)
     res = register_pair(pair.source, pair.target, CoarseConfig())

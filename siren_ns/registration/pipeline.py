@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Callable, Literal
 
 import torch
@@ -70,6 +70,17 @@ class CoarseConfig:
     matched target points occupy: support from one place (a repeated object) is not trusted."""
     min_coverage: int = 20
     """...and at least this many voxels."""
+    confirmed_min_coverage_fraction: float = 0.1
+    """Support more local than `min_coverage_fraction` but covering at least this fraction is trusted when the
+    fine stage vouches for the result: it confirms it with at least `confirmed_render_agreement` of the
+    overlap's pixels agreeing, and every other check passes. Weak lifted features (plain maps from another
+    trainer) match all over the map, so their correct results cover little of what was matched: nerfstudio
+    splatfacto maps of the fox capture, RE 0.07°, 13 %."""
+    confirmed_render_agreement: float = 0.12
+    """See `confirmed_min_coverage_fraction`. Measured (fine stage's `render_agreement`): correct results on real
+    fox pairs 0.17–0.23; wrong ones 0.011 and below (the fox pair rotated by 10°, twins matched across
+    disjoint crops of the hard suite: 0.0001–0.003), the fox map against its mirror image 0.096 (refused by
+    the thickness check anyway)."""
     max_runner_up_ratio: float = 0.4
     """RANSAC's best hypothesis rotated far from the result (`ransac.distinct_deg`), refitted, must cover less
     than this fraction of the voxels the result's refit covers: where another rotation explains the
@@ -506,8 +517,20 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
                 trusted, reason = ok, why
             elif trusted:  # the contest's winner, refined, must still pass the depth check
                 trusted, reason = ok, f"{best.reason}; refined, {why}" if ok else why
+        fine_info["vouched_for_local_support"] = False
         if trusted and not fr.confirmed:
             trusted, reason = False, f"the fine stage cannot confirm it: {fr.reason}"
+        elif (not trusted and not by_contest and fr.confirmed and fr.render_agreement >= cfg.confirmed_render_agreement
+              and cfg.confirmed_min_coverage_fraction < cfg.min_coverage_fraction):
+            local, support = replace(cfg, min_coverage_fraction=cfg.confirmed_min_coverage_fraction), dict(support)
+            ok, why, _ = _verdict(sets[best.route], source, target, T, local, support, lambda: progress(
+                "the fine stage confirms a result with local support: checking its depth agreement"))
+            if ok:
+                trusted, fine_info["vouched_for_local_support"] = True, True
+                reason = (
+                    f"{support['coverage_fraction']:.0%} of the matched voxels covered (under "
+                    f"{cfg.min_coverage_fraction:.0%}), but the fine stage confirms it ({fr.render_agreement:.0%} of "
+                    f"the overlap's pixels agree, at least {cfg.confirmed_render_agreement:.0%} needed); {why}")
         seconds["fine"] = time.perf_counter() - t1
     seconds["total"] = time.perf_counter() - t0
     counts.update(best.counts)
