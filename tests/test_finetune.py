@@ -252,3 +252,4 @@ def test_finetuning_leaves_splatfactos_refinement_off_unless_asked(tmp_path):
     on = finetune_config(base, densify=True, **kw).pipeline.model
     assert (on.stop_split_at, on.reset_alpha_every) == (base.pipeline.model.stop_split_at,
                                                         base.pipeline.model.reset_alpha_every)
+    assert on.stop_screen_size_at == 0 < base.pipeline.model.stop_screen_size_at  # not a new map's first steps

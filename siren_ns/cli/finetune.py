@@ -89,9 +89,10 @@ class FinetuneConfig:
     """Write a checkpoint every this many steps (and always at the end)."""
     densify: bool = False
     """splatfacto's refinement while finetuning (split, clone, cull, opacity resets, on its schedule counted from
-    the fused run's step). Off: the fused map's Gaussians are optimised as they are. Measured on a real fox pair
-    (CPU, 800 iterations): with it, held-out PSNR fell from 22.4 dB to 18.6 dB once refinement began at step 500,
-    and floaters grew from 136 to 4k."""
+    the fused run's step), without its screen-size rules, which belong to a new map's first steps. Off: the
+    fused map's Gaussians are optimised as they are. Measured on a real fox pair (CPU, 600 iterations): with
+    it, held-out PSNR falls from 23.2 dB to 18.8 dB at the first refinement (17.8 dB with the screen-size
+    rules)."""
     prune: bool = False
     """Before training, remove the fused map's Gaussians that no view supervises: those whose blending weights,
     summed over the masked-in pixels of every rendered view, stay under --prune-min-weight. Finetuning gives

@@ -50,7 +50,8 @@ def finetune_config(base, *, data: Path, checkpoint: Path, output_dir: Path, exp
     - the model's from-scratch warm-ups are off: no downscaled images at first (num_downscales 0), and every
       SH degree from the first steps (sh_degree_interval 1), since the map is trained already;
     - unless `densify`, splatfacto's refinement is off (no split, clone, cull or opacity reset): the map's
-      Gaussians are optimised as they are (`start_step`: the checkpoint's, for the reset schedule).
+      Gaussians are optimised as they are (`start_step`: the checkpoint's, for the reset schedule); with it,
+      its screen-size rules are off.
     """
     cfg = copy.deepcopy(base)
     data = Path(data)
@@ -68,7 +69,11 @@ def finetune_config(base, *, data: Path, checkpoint: Path, output_dir: Path, exp
     model = cfg.pipeline.model
     model.num_downscales = 0
     model.sh_degree_interval = 1
-    if not densify:  # no split, clone or cull, and no opacity reset before the run ends
+    if densify:
+        # splatfacto's screen-size rules (split every Gaussian over 5 % of the image, cull over 15 %) belong to a
+        # new map's first steps; on a trained map they split its large Gaussians wholesale.
+        model.stop_screen_size_at = 0
+    else:  # no split, clone or cull, and no opacity reset before the run ends
         model.stop_split_at = 0
         model.reset_alpha_every = max(model.reset_alpha_every, (start_step + iterations) // model.refine_every + 2)
     cfg.load_dir, cfg.load_step, cfg.load_checkpoint, cfg.load_config = None, None, Path(checkpoint), None
