@@ -28,8 +28,8 @@ class FuseConfig:
     dropped when another map's cameras saw its centre in more views than its own map's cameras did (a view
     sees a point inside its image unless the point lies behind that map's surface, rendered there, by more
     than `coverage_tolerance` of the depth). Needs the maps' training cameras (nerfstudio runs whose dataset
-    is found, or map files with 3DGS's cameras.json beside them); a map without them keeps all its Gaussians and claims no place. Applied before the dedupe
-    radius."""
+    is found, or map files with 3DGS's cameras.json beside them); a map without them keeps all its Gaussians
+    and claims no place. Applied before the dedupe radius."""
     coverage_tolerance: float = 0.1
     """How far behind a map's rendered surface, as a fraction of its depth, a point still counts as seen."""
     coverage_resolution: int = 240

@@ -78,9 +78,9 @@ class CoarseConfig:
     splatfacto maps of the fox capture, RE 0.07°, 13 %."""
     confirmed_render_agreement: float = 0.12
     """See `confirmed_min_coverage_fraction`. Measured (fine stage's `render_agreement`): correct results on real
-    fox pairs 0.17–0.23; wrong ones 0.011 and below (the fox pair rotated by 10°, twins matched across
-    disjoint crops of the hard suite: 0.0001–0.003), the fox map against its mirror image 0.096 (refused by
-    the thickness check anyway)."""
+    fox pairs 0.17–0.23; wrong ones 0.012 and below (the fox pair rotated by 10°: 0.011; twins matched across
+    disjoint crops, hard suite 0.0001–0.003, easy suite 0.0001–0.012); the fox map against its mirror image
+    0.096 (refused by the thickness check anyway)."""
     max_runner_up_ratio: float = 0.4
     """RANSAC's best hypothesis rotated far from the result (`ransac.distinct_deg`), refitted, must cover less
     than this fraction of the voxels the result's refit covers: where another rotation explains the
