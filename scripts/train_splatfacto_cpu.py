@@ -117,7 +117,8 @@ def main(args: Args) -> None:
                 "--machine.device-type", "cpu", "--machine.seed", str(args.seed), "--vis", "tensorboard",
                 "--steps-per-save", str(args.steps), "--steps-per-eval-image", "0", "--steps-per-eval-batch", "0",
                 "--steps-per-eval-all-images", "0",  # no eval: it needs LPIPS
-                "--pipeline.model.num-downscales", str(args.num_downscales), *shlex.split(args.train_args), "nerfstudio-data", "--downscale-factor", str(args.downscale)]
+                "--pipeline.model.num-downscales", str(args.num_downscales), *shlex.split(args.train_args),
+                "nerfstudio-data", "--downscale-factor", str(args.downscale)]
     config = args.out / "splatfacto" / "splatfacto" / "run" / "config.yml"
     with _no_lpips_download():  # building the model (training, export) would fetch LPIPS's weights
         train.entrypoint()

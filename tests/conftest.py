@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -40,3 +41,18 @@ def wall_map(x0, x1, y0, y1, z, step=0.1) -> GaussianMap:
 @pytest.fixture
 def small_cameras():
     return orbit_cameras(torch.zeros(3), 2.5, 3, width=37, height=29, fov_x_deg=50)
+
+
+def write_cameras_json(path, c2w, width=80, height=60, fx=50.0, fy=55.0):
+    """cameras.json as 3DGS writes it: its cameras hold R (camera-to-world rotation, OpenCV axes) and T (the
+    world-to-camera translation); the file holds the inverse of [Rᵀ | T] as `rotation` and `position`."""
+    entries = []
+    for i, pose in enumerate(c2w.double()):
+        R, T = pose[:3, :3], -pose[:3, :3].T @ pose[:3, 3]
+        Rt = torch.eye(4, dtype=torch.float64)
+        Rt[:3, :3], Rt[:3, 3] = R.T, T
+        inv = torch.linalg.inv(Rt)
+        entries.append({"id": i, "img_name": f"{i:05d}", "width": width, "height": height,
+                        "position": inv[:3, 3].tolist(), "rotation": inv[:3, :3].tolist(), "fx": fx, "fy": fy})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(entries))

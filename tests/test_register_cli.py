@@ -212,7 +212,7 @@ def test_nerfstudio_runs_as_inputs_report_data_frames_too(maps, tmp_path):
 def test_3dgs_output_folders_bring_their_cameras_to_the_fusion(maps, tmp_path):
     from siren_ns.render.cameras import orbit_cameras
 
-    from test_cameras_json import write_cameras_json
+    from conftest import write_cameras_json
 
     _, pair = maps
     paths = {}
