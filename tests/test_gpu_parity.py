@@ -180,3 +180,32 @@ def test_coarse_stage_with_the_similarity_pass_on_cuda_matches_the_cpu():
     R = on_cpu.T_target_source.R.double() @ on_gpu.T_target_source.R.double().T
     assert torch.rad2deg(torch.acos(((torch.trace(R) - 1) / 2).clamp(-1, 1))) < 0.05
     assert abs(on_cpu.T_target_source.s / on_gpu.T_target_source.s - 1) < 1e-3
+
+
+def test_ransac_polish_and_dedupe_on_cuda_match_the_cpu():
+    """The coarse stage's solvers on the GPU: same seed, same hypotheses (drawn on the CPU), so the same result
+    within float round-off; the brute-force neighbour search against the k-d tree."""
+    from siren_ns.geometry.sim3 import Sim3
+    from siren_ns.registration.neighbours import NearestNeighbours
+    from siren_ns.registration.polish import PolishConfig, polish_icp
+    from siren_ns.registration.ransac import RansacConfig, ransac_sim3
+
+    g = torch.Generator().manual_seed(3)
+    q = torch.rand(4000, 3, generator=g, dtype=torch.float64) * 5
+    T_true = Sim3(2.0, torch.linalg.matrix_exp(torch.tensor([[0, -0.4, 0.2], [0.4, 0, -0.1], [-0.2, 0.1, 0]],
+                                                             dtype=torch.float64)), torch.tensor([3.0, 1.0, -2.0]))
+    p = T_true.inverse().apply(q) + 0.01 * torch.randn(4000, 3, generator=g, dtype=torch.float64)
+    p[:2000] = torch.rand(2000, 3, generator=g, dtype=torch.float64) * 3  # half outliers
+    w = torch.ones(4000, dtype=torch.float64)
+    res = [ransac_sim3(p, q, w, 3.0, 5.0, RansacConfig(), torch.Generator().manual_seed(0), dev)
+           for dev in ("cpu", "cuda")]
+    assert res[0].hypotheses == res[1].hypotheses
+    assert (res[0].T_target_source.matrix() - res[1].T_target_source.matrix()).abs().max() < 1e-6
+    assert (res[0].inliers != res[1].inliers).sum() <= 2  # a pair on the threshold may flip
+    pol = [polish_icp(p[2000:].to(dev), q[2000:].to(dev), res[0].T_target_source, 5.0, PolishConfig())
+           for dev in ("cpu", "cuda")]
+    assert (pol[0].T_target_source.matrix() - pol[1].T_target_source.matrix()).abs().max() < 1e-9
+    x = torch.rand(50_000, 3, generator=g, dtype=torch.float64) * 5
+    d_cpu, j_cpu = NearestNeighbours(q).query(x, 0.2)
+    d_gpu, j_gpu = NearestNeighbours(q.cuda()).query(x.cuda(), 0.2)
+    assert torch.allclose(d_cpu, d_gpu.cpu(), atol=1e-12, rtol=0) and (j_cpu != j_gpu.cpu()).sum() <= 2

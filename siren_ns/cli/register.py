@@ -72,8 +72,9 @@ class RegisterConfig:
     seed: int = 0
     """Seed of every random choice."""
     device: str = "cpu"
-    """Device for rendering and encoding views (lifting features, the depth checks, the fine stage) and for the
-    coarse stage's feature similarity pass (cpu, cuda)."""
+    """Device (cpu, cuda) for rendering and encoding views (lifting features, the depth checks, the fine stage),
+    the coarse stage (feature similarity, RANSAC's scoring, the ICP polish, the support check) and the
+    fusion's dedupe radius. FPFH (open3d) stays on the CPU."""
     force: bool = False
     """Fuse and write even when the result is not trusted (support or depth agreement below the thresholds)."""
     drop_invalid: bool = False
@@ -315,7 +316,7 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
     kept, coverage = _best_seen(paths, maps, results, cfg, console)
     fused, duplicates = kept[0], 0
     for source, res in zip(kept[1:], results):
-        fused, dropped = fuse(fused, source, res.T_target_source, cfg.fusion)
+        fused, dropped = fuse(fused, source, res.T_target_source, cfg.fusion, cfg.device)
         duplicates += dropped
     fused = replace(fused, source=f"fused({', '.join(str(p) for p in paths)})")
 

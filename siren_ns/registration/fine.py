@@ -481,11 +481,10 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
     opaque = lambda m: m.select(m.opacities >= cfg.min_opacity).without_features()  # noqa: E731
     tgt = opaque(crop_to_box(target, centre, R, lo, hi))
     focus_centre = focus.mean(0)
-    from scipy.spatial import cKDTree
-
+    from siren_ns.registration.neighbours import NearestNeighbours
     from siren_ns.registration.polish import alignment_cost
 
-    tree = cKDTree(tgt.means.double().numpy())
+    tree = NearestNeighbours(tgt.means.double())
     src_points = source.means[source.opacities >= cfg.min_opacity].double()
     src_points = src_points[in_box(T_coarse.apply(src_points), centre, R, lo, hi)]
     geometric_cost = lambda T: alignment_cost(tree, src_points, T, cfg.geometric_distance * ext)  # noqa: E731

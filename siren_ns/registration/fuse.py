@@ -10,6 +10,7 @@ from torch import Tensor
 
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
+from siren_ns.registration.neighbours import NearestNeighbours
 from siren_ns.render.visibility import DepthBuffers, seen_most_by_own
 
 
@@ -54,17 +55,17 @@ def best_seen(maps: Sequence[GaussianMap], T_ref_map: Sequence[Sim3], buffers: S
     return keep
 
 
-def fuse(target: GaussianMap, source: GaussianMap, T_target_source: Sim3, cfg: FuseConfig) -> tuple[GaussianMap, int]:
-    """-> (fused map in the target frame, number of source Gaussians dropped as duplicates)"""
+def fuse(target: GaussianMap, source: GaussianMap, T_target_source: Sim3, cfg: FuseConfig,
+         device: str = "cpu") -> tuple[GaussianMap, int]:
+    """-> (fused map in the target frame, number of source Gaussians dropped as duplicates); the dedupe
+    radius's neighbour search on `device`."""
     moved = source.transformed(T_target_source)
     dropped = 0
     if cfg.dedupe_radius > 0:
-        from scipy.spatial import cKDTree
-
         r = cfg.dedupe_radius * target.robust_extent()
-        d, _ = cKDTree(target.means.double().cpu().numpy()).query(moved.means.double().cpu().numpy(), k=1,
-                                                                  distance_upper_bound=r)
-        keep = torch.from_numpy(d >= r)
+        dev = torch.device(device)
+        d, _ = NearestNeighbours(target.means.double().to(dev)).query(moved.means.double().to(dev), r)
+        keep = (d >= r).cpu()
         dropped = int((~keep).sum())
         moved = moved.select(keep)
     if (target.features is None) != (moved.features is None) or (

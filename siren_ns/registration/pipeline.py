@@ -95,8 +95,9 @@ class CoarseConfig:
     seed: int = 0
     """Seed of every random choice (subsets, partner sampling, RANSAC)."""
     device: str = "cpu"
-    """Device of the feature similarity pass (a product of the two maps' features, the coarse stage's heaviest
-    step) and of the depth checks' renders; the rest of the coarse stage runs on the CPU."""
+    """Device of the feature similarity pass, RANSAC's scoring and refits, the ICP polish, the support check and
+    the depth checks' renders. Minimal sets are drawn on the CPU, so that a seed gives the same hypotheses on
+    every device; FPFH (open3d) and the selection's neighbour filters run on the CPU."""
 
 
 @dataclass
@@ -239,7 +240,7 @@ def _solve(pairs: _Correspondences, ext_s: float, ext_t: float, cfg: CoarseConfi
     stats: dict = {}
     runner_up = None
     if cfg.method == "r":
-        rr = ransac_sim3(p, q, w, ext_s, ext_t, cfg.ransac, g)
+        rr = ransac_sim3(p, q, w, ext_s, ext_t, cfg.ransac, g, cfg.device)
         if rr is None:
             return None, None, stats, None
         T, inl = rr.T_target_source, rr.inliers
@@ -298,8 +299,10 @@ def _depth_verdict(source, target, T, ext_t, inlier_points, cfg: CoarseConfig, s
 
 def _support_stats(pairs: _Correspondences, T: Sim3, ext_t: float, cfg: CoarseConfig, stats: dict) -> Tensor:
     """Support figures of T into `stats`. -> inlier mask [E]"""
-    inl, cov, cov_frac = support(T, pairs.p, pairs.q, cfg.ransac.inlier_threshold * ext_t,
+    dev = torch.device(cfg.device)
+    inl, cov, cov_frac = support(T, pairs.p.to(dev), pairs.q.to(dev), cfg.ransac.inlier_threshold * ext_t,
                                  cfg.ransac.coverage_voxel * ext_t)
+    inl = inl.cpu()
     stats.update(inlier_fraction=float(inl.float().mean()), coverage_voxels=cov, coverage_fraction=cov_frac)
     return inl
 
@@ -319,6 +322,14 @@ def _verdict(pairs: _Correspondences, source, target, T: Sim3, cfg: CoarseConfig
     return trusted, reason, inl
 
 
+def _polish(source, target, cand_s, cand_t, T: Sim3, cfg: CoarseConfig, fs=None, ft=None):
+    """`polish_icp` of the candidates' centres on `cfg.device`."""
+    dev = torch.device(cfg.device)
+    on = lambda x: None if x is None else x.to(dev)  # noqa: E731
+    return polish_icp(on(source.means[cand_s]), on(target.means[cand_t]), T, target.robust_extent(), cfg.polish,
+                      on(fs), on(ft))
+
+
 def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, progress) -> RouteResult:
     t0 = time.perf_counter()
     ext_s, ext_t = source.robust_extent(), target.robust_extent()
@@ -334,8 +345,7 @@ def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, prog
     if cfg.polish.enabled:
         progress(f"{name} route: polishing with scaled ICP")
         with_f = cfg.polish.use_features and cfg.match.fpfh_weight == 0 and fs is not None
-        pr = polish_icp(source.means[cand_s], target.means[cand_t], T, ext_t, cfg.polish,
-                        fs if with_f else None, ft if with_f else None)
+        pr = _polish(source, target, cand_s, cand_t, T, cfg, fs if with_f else None, ft if with_f else None)
         if _valid(pr.T_target_source):
             T = pr.T_target_source
         stats.update(polish_accepted=pr.accepted, cost_before_polish=pr.score_before,
@@ -384,8 +394,8 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
                                 int(st.get("depth_pixels", 0)), st.get("inlier_thickness", math.nan), r is best),
                       sets[r.route]))
         if r.runner_up is not None:  # polished like the route's result, before poses are compared
-            T = r.runner_up if not cfg.polish.enabled else polish_icp(
-                source.means[cand_s], target.means[cand_t], r.runner_up, ext_t, cfg.polish).T_target_source
+            T = r.runner_up if not cfg.polish.enabled else _polish(
+                source, target, cand_s, cand_t, r.runner_up, cfg).T_target_source
             cands.append((Candidate(f"{r.route} runner-up", r.route, T, math.nan, 0, math.nan), sets[r.route]))
     same = [[one_pose(a.T_target_source, b.T_target_source) for b, _ in cands] for a, _ in cands]
     competes = lambda c: valid(c, cfg.verify.min_thickness, cfg.verify.min_pixels)  # noqa: E731

@@ -13,6 +13,7 @@ from torch import Tensor
 
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration.closed_form import solve_sim3
+from siren_ns.registration.neighbours import NearestNeighbours
 
 
 @dataclass
@@ -41,31 +42,30 @@ class PolishResult:
     """`alignment_cost` of the coarse and the polished transform (lower is better)."""
 
 
-def alignment_cost(tree, source_points: Tensor, T: Sim3, distance: float) -> float:
+def alignment_cost(target: NearestNeighbours, source_points: Tensor, T: Sim3, distance: float) -> float:
     """Mean over source points of min(d, distance)² / distance², d the distance to the nearest target point
     under T: the robust objective ICP lowers; 1 where the maps do not overlap."""
-    d, _ = tree.query(T.apply(source_points).numpy(), k=1, distance_upper_bound=distance)
-    return float((torch.from_numpy(d).clamp(max=distance) / distance).pow(2).mean())
+    d, _ = target.query(T.apply(source_points), distance)
+    return float((d.clamp(max=distance) / distance).pow(2).mean())
 
 
 def polish_icp(source_points: Tensor, target_points: Tensor, T_init: Sim3, target_extent: float, cfg: PolishConfig,
                source_features: Tensor | None = None, target_features: Tensor | None = None) -> PolishResult:
-    """source_points: [N, 3], target_points: [M, 3] (float64); features: [N, D], [M, D] unit, or None."""
-    from scipy.spatial import cKDTree
-
+    """source_points: [N, 3], target_points: [M, 3]; features: [N, D], [M, D] unit, or None; all on one device,
+    where the iterations run (float64)."""
     src, tgt = source_points.double(), target_points.double()
-    tree = cKDTree(tgt.numpy())
+    target = NearestNeighbours(tgt)
     end = cfg.end_distance * target_extent
     T = T_init
     half = max(cfg.iterations // 2, 1)
     for k in range(cfg.iterations):
         tau = target_extent * cfg.start_distance * (cfg.end_distance / cfg.start_distance) ** min(k / half, 1.0)
         x = T.apply(src)
-        d, j = tree.query(x.numpy(), k=1, distance_upper_bound=tau)
-        ok = torch.from_numpy(d < tau)
+        d, j = target.query(x, tau)
+        ok = d < tau
         if ok.sum() < 10:
             break
-        d_ok, j_ok = torch.from_numpy(d)[ok], torch.from_numpy(j)[ok]
+        d_ok, j_ok = d[ok], j[ok]
         w = (1 - (d_ok / tau) ** 2) ** 2  # Tukey's biweight
         if cfg.use_features and source_features is not None and target_features is not None:
             w = w * (source_features[ok] * target_features[j_ok]).sum(-1).double().clamp_min(0)
@@ -77,7 +77,7 @@ def polish_icp(source_points: Tensor, target_points: Tensor, T_init: Sim3, targe
         if abs(step.s - 1) < 1e-7 and (step.R - torch.eye(3, dtype=torch.float64)).abs().max() < 1e-7 and \
                 step.t.norm() < 1e-6 * target_extent:
             break
-    before = alignment_cost(tree, src, T_init, end)
-    after = alignment_cost(tree, src, T, end)
+    before = alignment_cost(target, src, T_init, end)
+    after = alignment_cost(target, src, T, end)
     accepted = after <= before
     return PolishResult(T if accepted else T_init, accepted, before, after)

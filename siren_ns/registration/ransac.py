@@ -145,18 +145,24 @@ def _refit(s, R, t, p, q, w, thr, iterations):
 
 
 def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_extent: float, cfg: RansacConfig,
-                generator: torch.Generator) -> RansacResult | None:
+                generator: torch.Generator, device: str | torch.device = "cpu") -> RansacResult | None:
     """p, q: [E, 3] matched source and target points, w: [E] weights -> the best-covered Sim(3), or None when
-    every minimal set sampled was degenerate (collinear, too short, or solved to a zero scale)."""
+    every minimal set sampled was degenerate (collinear, too short, or solved to a zero scale).
+
+    Minimal sets are drawn on the CPU with `generator`, then solved, scored and refitted on `device`: one seed
+    gives the same hypotheses on every device."""
     E = len(p)
     if E < 3:
         raise ValueError(f"RANSAC needs at least 3 correspondences, got {E}")
+    dev = torch.device(device)
     # Centred, the coordinates are small enough for float32 scoring however far from its origin a map lies.
-    c_p, c_q = p.double().mean(0), q.double().mean(0)
-    p64, q64, w64 = p.double() - c_p, q.double() - c_q, w.double()
+    p, q, w = p.detach().cpu().double(), q.detach().cpu().double(), w.detach().cpu().double()
+    c_p, c_q = p.mean(0), q.mean(0)
+    p64, q64, w64 = ((x - c).to(dev) for x, c in ((p, c_p), (q, c_q), (w, 0.0)))
+    p_cpu, q_cpu, w_cpu = (p - c_p).float(), (q - c_q).float(), w.float()  # for drawing minimal sets
     p, q, w = p64.float(), q64.float(), w64.float()
     thr = cfg.inlier_threshold * target_extent
-    score_idx = torch.randperm(E, generator=generator)[:cfg.max_score_pairs]
+    score_idx = torch.randperm(E, generator=generator)[:cfg.max_score_pairs].to(dev)
     ps, qs = p[score_idx], q[score_idx]
     vid_all = _voxel_ids(q, cfg.coverage_voxel * target_extent)
     vid = torch.unique(vid_all[score_idx], return_inverse=True)[1]
@@ -166,8 +172,8 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
     solved, attempts, needed = 0, 0, cfg.max_hypotheses
     while solved < min(needed, cfg.max_hypotheses) and attempts < 50:
         attempts += 1
-        tri = _sample_triplets(p, q, w, 8 * cfg.batch_size, cfg, source_extent, target_extent, generator)
-        tri = tri[: min(cfg.batch_size, cfg.max_hypotheses - solved)]
+        tri = _sample_triplets(p_cpu, q_cpu, w_cpu, 8 * cfg.batch_size, cfg, source_extent, target_extent, generator)
+        tri = tri[: min(cfg.batch_size, cfg.max_hypotheses - solved)].to(dev)
         if len(tri) == 0:
             continue
         s, R, t = solve_sim3(p[tri], q[tri], w[tri])
@@ -180,14 +186,14 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
         cov = _coverage(inl, vid, n_vox)
         frac = inl.float().mean(1)
         top = torch.topk(cov, min(cfg.refit_top, len(cov))).indices
-        best.extend((float(cov[k]), float(frac[k]), s[k], R[k], t[k]) for k in top)
+        best.extend((c, f, s[k], R[k], t[k]) for k, c, f in zip(top, cov[top].tolist(), frac[top].tolist()))
         best = sorted(best, key=lambda x: -x[0])[: cfg.refit_top]
         # Runner-up candidates: the batch's best-covered hypothesis rotated far from the best so far (the best
         # modes outnumber the others, so a plain top-k would hold only the winner's neighbours).
-        far = _angles_deg(best[0][3], R) > cfg.distinct_deg
-        if far.any():
-            k = int(torch.where(far, cov, torch.full_like(cov, -1)).argmax())
-            pool.append((float(cov[k]), s[k], R[k], t[k]))
+        far_cov = torch.where(_angles_deg(best[0][3], R) > cfg.distinct_deg, cov, torch.full_like(cov, -1))
+        k = int(far_cov.argmax())
+        if far_cov[k] >= 0:
+            pool.append((float(far_cov[k]), s[k], R[k], t[k]))
         eps = max(b[1] for b in best)
         if eps > 0:
             needed = max(cfg.min_hypotheses,
@@ -200,18 +206,20 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
         s, R, t, inl = _refit(s.double(), R.double(), t.double(), p64, q64, w64, thr, cfg.refit_iterations)
         results.append((int(_coverage(inl[None], vid_all, n_vox_all)[0]), float(w[inl].sum()), s, R, t, inl))
     cov, _, s, R, t, inl = max(results, key=lambda r: (r[0], r[1]))
+    s, R, t = float(s), R.cpu(), t.cpu()
     runner_cov, runner_angle, runner = 0, float("nan"), None
     distinct = []
     if pool:
-        angles = _angles_deg(R, torch.stack([c[2] for c in pool]))
+        angles = _angles_deg(R, torch.stack([c[2] for c in pool]).cpu())
         distinct = [c for c, a in zip(pool, angles) if a > cfg.distinct_deg]
     if distinct:
         _, rs, rR, rt = max(distinct, key=lambda c: c[0])
         rs, rR, rt, rinl = _refit(rs.double(), rR.double(), rt.double(), p64, q64, w64, thr, cfg.refit_iterations)
+        rs, rR, rt = float(rs), rR.cpu(), rt.cpu()
         runner_angle = float(_angles_deg(R, rR[None])[0])
         if runner_angle > cfg.distinct_deg:  # the refit may fall back into the winner's basin
             runner_cov = int(_coverage(rinl[None], vid_all, n_vox_all)[0])
-            runner = Sim3(float(rs), rR, rt + c_q - float(rs) * rR @ c_p)
+            runner = Sim3(rs, rR, rt + c_q - rs * rR @ c_p)
     # back from centred coordinates: q = s R (p - c_p) + t + c_q
-    T = Sim3(float(s), R, t + c_q - float(s) * R @ c_p)
-    return RansacResult(T, inl, cov, cov / n_vox_all, solved, runner_cov, runner_angle, runner)
+    T = Sim3(s, R, t + c_q - s * R @ c_p)
+    return RansacResult(T, inl.cpu(), cov, cov / n_vox_all, solved, runner_cov, runner_angle, runner)
