@@ -525,3 +525,30 @@ def test_a_half_turn_backed_by_the_features_loses_the_contest_to_the_geometry():
     assert res.support["contest_winner"] == "geometric", res.support.get("contest")
     agreements = {c["label"]: c["depth_agreement"] for c in res.support["contest"]}
     assert agreements["geometric"] >= agreements["semantic"] + CoarseConfig().contest.margin, agreements
+
+
+def test_a_contest_won_by_a_route_refused_before_its_depth_check_reports_every_depth_figure():
+    """Every route refused on support: the candidate that draws best takes their place, and transform.json and
+    report.md get all its depth figures (computed in the contest, not in its route's verdict; a missing one
+    was a KeyError in report.md)."""
+    cfg = SUITES["easy"](0)
+    pair = make_registration_pair(dataclasses.replace(cfg, scene=dataclasses.replace(cfg.scene, n_gaussians=8000)))
+    (source, c_s), (target, c_t) = pair.source.centred(), pair.target.centred()
+    T_true = Sim3(1.0, torch.eye(3), -c_t) @ pair.T_target_source @ Sim3(1.0, torch.eye(3), c_s)
+    g = torch.Generator().manual_seed(0)
+    idx = torch.randperm(len(source), generator=g)[:3000]
+    inside = torch.nonzero(pair.source_in_overlap[idx]).squeeze(-1)
+    p = source.means[idx[inside]].double()
+    sets = {"semantic": P._Correspondences(p, T_true.apply(p), torch.ones(len(p), dtype=torch.float64), {}),
+            "geometric": P._Correspondences(p, T_true.apply(p), torch.ones(len(p), dtype=torch.float64), {})}
+    turned = Sim3(1.0, torch.tensor(Rotation.from_euler("z", 40, degrees=True).as_matrix()), torch.zeros(3)) @ T_true
+    coverage_only = {"inlier_fraction": 0.2, "coverage_voxels": 50, "coverage_fraction": 0.15}
+    results = {"semantic": P.RouteResult("semantic", T_true, False, "too local", {}, dict(coverage_only)),
+               "geometric": P.RouteResult("geometric", turned, False, "too local", {}, dict(coverage_only, coverage_fraction=0.2))}
+    cand = torch.arange(len(source)), torch.arange(len(target))
+    ccfg = CoarseConfig(polish=dataclasses.replace(CoarseConfig().polish, enabled=False))
+    won, by_contest = P._contest(results["geometric"], results, sets, source, target, *cand, ccfg, lambda s: None)
+    assert by_contest and won.trusted and won.route == "semantic"
+    for key in ("depth_agreement", "depth_pixels", "depth_views", "depth_shared_coverage", "inlier_thickness"):
+        assert key in won.support, key
+    assert won.support["depth_agreement"] >= 0.7

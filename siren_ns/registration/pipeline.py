@@ -399,6 +399,7 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
             cands.append((Candidate(f"{r.route} runner-up", r.route, T, math.nan, 0, math.nan), sets[r.route]))
     same = [[one_pose(a.T_target_source, b.T_target_source) for b, _ in cands] for a, _ in cands]
     competes = lambda c: valid(c, cfg.verify.min_thickness, cfg.verify.min_pixels)  # noqa: E731
+    checked: dict[int, dict] = {}  # the depth figures of the candidates checked here
     for i, (c, pairs) in enumerate(cands):
         if not math.isnan(c.agreement):
             continue
@@ -411,6 +412,7 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
         inl = _support_stats(pairs, c.T_target_source, ext_t, cfg, st)
         _depth_verdict(source, target, c.T_target_source, ext_t, pairs.q[inl], cfg, st)
         c.agreement, c.pixels, c.thickness = st["depth_agreement"], st["depth_pixels"], st["inlier_thickness"]
+        checked[i] = {k: v for k, v in st.items() if k.startswith("depth_") or k == "inlier_thickness"}
     v = decide([c for c, _ in cands], same, best.trusted, cfg.verify.min_thickness, cfg.verify.min_pixels,
                cfg.contest)
     won, pairs = cands[v.winner]
@@ -425,7 +427,7 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
     else:
         stats = dict(results[won.route].support)
         inl = _support_stats(pairs, won.T_target_source, ext_t, cfg, stats)
-        stats.update(depth_agreement=won.agreement, depth_pixels=won.pixels, inlier_thickness=won.thickness)
+        stats.update(checked.get(v.winner, {}))  # a runner-up's, or a route's refused before its depth check
         counts = dict(results[won.route].counts, inlier_pairs=int(inl.sum()))
     stats["contest"], stats["contest_winner"] = summary, won.label
     return RouteResult(won.route, won.T_target_source, v.trusted, v.reason, counts, stats, best.seconds), True
