@@ -269,6 +269,7 @@ def test_local_support_is_trusted_only_when_the_fine_stage_vouches_for_it(monkey
     res = register_pair(pair.source, pair.target, cfg, fine=F.FineConfig())
     assert res.trusted == trusted and res.fine["vouched_for_local_support"] == trusted, res.reason
     assert ("but the fine stage confirms it" in res.reason) == trusted
+    assert "support above the thresholds" not in res.reason  # it is not, without the voucher
     assert rotation_error_deg(res.T_target_source.R, pair.T_target_source.R) < 1.0
     if trusted:
         assert not register_pair(pair.source, pair.target, cfg).trusted  # no fine stage, no voucher

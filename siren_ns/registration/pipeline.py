@@ -263,6 +263,9 @@ def _solve(pairs: _Correspondences, ext_s: float, ext_t: float, cfg: CoarseConfi
     return T, inl, stats, runner_up
 
 
+SUPPORT_OK = "support above the thresholds"
+
+
 def _support_verdict(stats: dict, cfg: CoarseConfig) -> tuple[bool, str]:
     if stats["inlier_fraction"] < cfg.min_inlier_fraction:
         return False, (f"only {stats['inlier_fraction']:.1%} of the correspondences agree with the result (at least "
@@ -277,7 +280,7 @@ def _support_verdict(stats: dict, cfg: CoarseConfig) -> tuple[bool, str]:
         return False, (f"a transform rotated {stats['runner_up_angle_deg']:.0f}° from the result is nearly as well "
                        f"supported ({runner} voxels against {won}; at most {cfg.max_runner_up_ratio:.0%} allowed): the "
                        f"scene is symmetric or repetitive and the correspondences cannot tell the two apart")
-    return True, "support above the thresholds"
+    return True, SUPPORT_OK
 
 
 def _depth_verdict(source, target, T, ext_t, inlier_points, cfg: CoarseConfig, stats: dict) -> tuple[bool, str]:
@@ -542,7 +545,8 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
                 reason = (
                     f"{support['coverage_fraction']:.0%} of the matched voxels covered (under "
                     f"{cfg.min_coverage_fraction:.0%}), but the fine stage confirms it ({fr.render_agreement:.0%} of "
-                    f"the overlap's pixels agree, at least {cfg.confirmed_render_agreement:.0%} needed); {why}")
+                    f"the overlap's pixels agree, at least {cfg.confirmed_render_agreement:.0%} needed); "
+                    + why.removeprefix(f"{SUPPORT_OK} and "))
         seconds["fine"] = time.perf_counter() - t1
     seconds["total"] = time.perf_counter() - t0
     counts.update(best.counts)
