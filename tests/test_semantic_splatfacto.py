@@ -154,6 +154,16 @@ def test_bad_dataset_path_and_encoder_fail_before_training(dataset, tmp_path):
     cfg = small_train_config(tmp_path / "nope", tmp_path, steps=1, cache_dir=tmp_path / "c")
     with pytest.raises(SemanticSetupError, match="nope: dataset path does not exist"):
         cfg.pipeline.datamanager.setup(device="cpu")
+    (tmp_path / "empty").mkdir()
+    cfg = small_train_config(tmp_path / "empty", tmp_path, steps=1, cache_dir=tmp_path / "c")
+    with pytest.raises(SemanticSetupError, match="empty/transforms.json does not exist"):
+        cfg.pipeline.datamanager.setup(device="cpu")
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "transforms.json").write_text("{not json")
+    cfg = small_train_config(broken, tmp_path, steps=1, cache_dir=tmp_path / "c")
+    with pytest.raises(SemanticSetupError, match="broken: a dataset file is not valid JSON"):
+        cfg.pipeline.datamanager.setup(device="cpu")
     cfg = small_train_config(dataset, tmp_path, steps=1, cache_dir=tmp_path / "c")
     cfg.pipeline.datamanager.encoder = "no-such-encoder"
     with pytest.raises(SemanticSetupError, match="xfeat"):

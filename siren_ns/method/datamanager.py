@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -89,7 +91,13 @@ class SemanticDatamanager(FullImageDatamanager):
         data = config.data if config.data is not None else config.dataparser.data
         if data is None or not Path(data).exists():
             raise SemanticSetupError(f"{data}: dataset path does not exist")
-        super().__init__(config, *args, test_mode=test_mode, **kwargs)
+        try:
+            super().__init__(config, *args, test_mode=test_mode, **kwargs)
+        except FileNotFoundError as e:  # raised deep inside the dataparser: name the file and what reads it
+            raise SemanticSetupError(f"{data}: {e.filename or e} does not exist (the "
+                                     f"{type(config.dataparser).__name__.removesuffix('Config')} needs it)") from None
+        except json.JSONDecodeError as e:
+            raise SemanticSetupError(f"{data}: a dataset file is not valid JSON ({e})") from None
         self.train_dataset.metadata["semantic_encoder"] = config.encoder
         if test_mode == "val":  # training: fail on bad images or missing weights now, not at step 0
             _check_images(self.train_dataparser_outputs.image_filenames)
