@@ -195,6 +195,27 @@ def test_mutual_top_k_equals_brute_force():
     assert torch.allclose(ba.sims, v) and torch.equal(ba.idx, j)
 
 
+def test_mutual_top_k_in_a_subspace_finds_the_exact_partners_with_exact_similarities():
+    """Wide features with the low-rank structure of dense features of one scene: the principal-subspace search
+    returns the brute-force partners for all but a bounded few rows, each with its exact cosine."""
+    g = torch.Generator().manual_seed(10)
+    W = torch.randn(24, 256, generator=g) / 24 ** 0.5
+    F = torch.nn.functional.normalize(torch.randn(5000, 24, generator=g) @ W
+                                      + 0.3 * torch.randn(5000, 256, generator=g) / 16, dim=-1)
+    a, b = F[:2600], F[2600:]
+    S = a @ b.T
+    for (got, exact_sims), (ref_v, ref_j) in zip(
+            ((mutual_top_k(a, b, 8, chunk=700, search_dims=32)[0], S), (mutual_top_k(a, b, 8, search_dims=32)[1], S.T)),
+            (S.topk(8, 1), S.T.topk(8, 1))):
+        assert torch.allclose(got.sims, torch.gather(exact_sims, 1, got.idx), atol=1e-5)  # exact cosines
+        assert (got.sims[:, :-1] >= got.sims[:, 1:] - 1e-6).all()  # descending
+        same = torch.tensor([set(x.tolist()) == set(y.tolist()) for x, y in zip(got.idx, ref_j)])
+        assert same.float().mean() > 0.99, same.float().mean()
+        assert (got.idx[:, 0] == ref_j[:, 0]).float().mean() > 0.995
+    exact = mutual_top_k(a, b, 8)
+    assert torch.equal(mutual_top_k(a, b, 8, search_dims=256)[0].idx, exact[0].idx)  # not wider: exact search
+
+
 def test_match_pairs_are_unique_within_distance_and_weighted():
     g = torch.Generator().manual_seed(9)
     a = torch.nn.functional.normalize(torch.randn(400, 16, generator=g), dim=-1)

@@ -19,6 +19,13 @@ class MatchConfig:
     """M: partners sampled for each source Gaussian."""
     candidates: int = 16
     """Partners are sampled among this many most similar Gaussians of the other map..."""
+    search_dims: int = 64
+    """Features wider than this (CLIP's 512) are searched in this many principal directions of both maps'
+    features first, then the `shortlist`·`candidates` best there ranked by their exact cosine: 30k×30k
+    512-d features with low-rank structure, 2 cores: 10.9 s instead of 24.4 s, the same 16 partners for
+    every row checked. 0: exact search at any width. xfeat's 64-d features are searched exactly."""
+    shortlist: int = 2
+    """See `search_dims`."""
     max_distance: float = 0.05
     """...that are also within this cosine distance of the best one."""
     sampling: Literal["uniform", "similarity"] = "similarity"

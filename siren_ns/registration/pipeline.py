@@ -172,7 +172,8 @@ def unusable_reason(gmap: GaussianMap) -> str | None:
 def _top_k(fs: Tensor, ft: Tensor, cfg: CoarseConfig) -> tuple[TopK, TopK]:
     """`mutual_top_k` on `cfg.device`, the candidate lists brought back to the CPU."""
     dev = torch.device(cfg.device)
-    lists = mutual_top_k(fs.to(dev), ft.to(dev), cfg.match.candidates)
+    lists = mutual_top_k(fs.to(dev), ft.to(dev), cfg.match.candidates, search_dims=cfg.match.search_dims,
+                         shortlist=cfg.match.shortlist)
     return tuple(TopK(t.sims.cpu(), t.idx.cpu()) for t in lists)
 
 
