@@ -209,3 +209,17 @@ def test_ransac_polish_and_dedupe_on_cuda_match_the_cpu():
     d_cpu, j_cpu = NearestNeighbours(q).query(x, 0.2)
     d_gpu, j_gpu = NearestNeighbours(q.cuda()).query(x.cuda(), 0.2)
     assert torch.allclose(d_cpu, d_gpu.cpu(), atol=1e-12, rtol=0) and (j_cpu != j_gpu.cpu()).sum() <= 2
+
+
+def test_subspace_similarity_search_on_cuda_matches_the_cpu():
+    from siren_ns.registration.similarity import mutual_top_k
+
+    g = torch.Generator().manual_seed(6)
+    W = torch.randn(24, 512, generator=g) / 24 ** 0.5
+    F = torch.nn.functional.normalize(torch.randn(9000, 24, generator=g) @ W
+                                      + 0.3 * torch.randn(9000, 512, generator=g) / 512 ** 0.5, dim=-1)
+    a, b = F[:4000], F[4000:]
+    cpu, gpu = mutual_top_k(a, b, 16, search_dims=64), mutual_top_k(a.cuda(), b.cuda(), 16, search_dims=64)
+    for c, d in zip(cpu, gpu):
+        assert torch.allclose(c.sims, d.sims.cpu(), atol=1e-5)
+        assert (c.idx == d.idx.cpu()).float().mean() > 0.999
