@@ -69,7 +69,6 @@ def _time_one(pair, args: BenchRegisterSpeed, device: str) -> dict:
     res = register_pair(pair.source, pair.target, CoarseConfig(device=device, route=args.route), fine=fine)
     out = {"seconds": {k: round(v, 2) for k, v in res.seconds.items()}, "wall": round(time.perf_counter() - t0, 2),
            "RE_deg": rotation_error_deg(res.T_target_source.R, pair.T_target_source.R), "trusted": res.trusted,
-           "T_target_source": res.T_target_source.to_dict(),
            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024}
     if device.startswith("cuda"):
         out["peak_cuda_mib"] = torch.cuda.max_memory_allocated() // 2**20

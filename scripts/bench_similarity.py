@@ -35,12 +35,17 @@ class BenchSimilarity:
     noise: float = 0.3
     """Norm of the per-row noise relative to the structure's."""
     k: int = MatchConfig.candidates
+    """Partners per row (the coarse stage's `--coarse.match.candidates`)."""
     search_dims: int = MatchConfig.search_dims
+    """Principal directions of the subspace search (`--coarse.match.search-dims`)."""
     shortlist: int = MatchConfig.shortlist
+    """Shortlist of the subspace search, in multiples of k (`--coarse.match.shortlist`)."""
     check_rows: int = 3000
     """Rows whose partner sets are compared with the exact search."""
     device: str = "cpu"
+    """Device of both searches."""
     seed: int = 0
+    """Seed of the generated features."""
 
 
 def _timed(fn, device: str):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-
 import os
 from dataclasses import dataclass, field
 from functools import cached_property

@@ -484,10 +484,10 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
     from siren_ns.registration.neighbours import NearestNeighbours
     from siren_ns.registration.polish import alignment_cost
 
-    tree = NearestNeighbours(tgt.means.double())
+    target_nn = NearestNeighbours(tgt.means.double())
     src_points = source.means[source.opacities >= cfg.min_opacity].double()
     src_points = src_points[in_box(T_coarse.apply(src_points), centre, R, lo, hi)]
-    geometric_cost = lambda T: alignment_cost(tree, src_points, T, cfg.geometric_distance * ext)  # noqa: E731
+    geometric_cost = lambda T: alignment_cost(target_nn, src_points, T, cfg.geometric_distance * ext)  # noqa: E731
 
     def render(gmap: GaussianMap) -> _Renders:
         """Renders on `cfg.device`, brought back to the CPU (flow, keypoints and solvers run there)."""

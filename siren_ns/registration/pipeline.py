@@ -326,12 +326,11 @@ def _verdict(pairs: _Correspondences, source, target, T: Sim3, cfg: CoarseConfig
     return trusted, reason, inl
 
 
-def _polish(source, target, cand_s, cand_t, T: Sim3, cfg: CoarseConfig, fs=None, ft=None):
+def _polish(source, target, cand_s, cand_t, T: Sim3, ext_t: float, cfg: CoarseConfig, fs=None, ft=None):
     """`polish_icp` of the candidates' centres on `cfg.device`."""
     dev = torch.device(cfg.device)
     on = lambda x: None if x is None else x.to(dev)  # noqa: E731
-    return polish_icp(on(source.means[cand_s]), on(target.means[cand_t]), T, target.robust_extent(), cfg.polish,
-                      on(fs), on(ft))
+    return polish_icp(on(source.means[cand_s]), on(target.means[cand_t]), T, ext_t, cfg.polish, on(fs), on(ft))
 
 
 def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, progress) -> RouteResult:
@@ -349,7 +348,7 @@ def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, prog
     if cfg.polish.enabled:
         progress(f"{name} route: polishing with scaled ICP")
         with_f = cfg.polish.use_features and cfg.match.fpfh_weight == 0 and fs is not None
-        pr = _polish(source, target, cand_s, cand_t, T, cfg, fs if with_f else None, ft if with_f else None)
+        pr = _polish(source, target, cand_s, cand_t, T, ext_t, cfg, fs if with_f else None, ft if with_f else None)
         if _valid(pr.T_target_source):
             T = pr.T_target_source
         stats.update(polish_accepted=pr.accepted, cost_before_polish=pr.score_before,
@@ -399,7 +398,7 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
                       sets[r.route]))
         if r.runner_up is not None:  # polished like the route's result, before poses are compared
             T = r.runner_up if not cfg.polish.enabled else _polish(
-                source, target, cand_s, cand_t, r.runner_up, cfg).T_target_source
+                source, target, cand_s, cand_t, r.runner_up, ext_t, cfg).T_target_source
             cands.append((Candidate(f"{r.route} runner-up", r.route, T, math.nan, 0, math.nan), sets[r.route]))
     same = [[one_pose(a.T_target_source, b.T_target_source) for b, _ in cands] for a, _ in cands]
     competes = lambda c: valid(c, cfg.verify.min_thickness, cfg.verify.min_pixels)  # noqa: E731

@@ -158,9 +158,9 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
     # Centred, the coordinates are small enough for float32 scoring however far from its origin a map lies.
     p, q, w = p.detach().cpu().double(), q.detach().cpu().double(), w.detach().cpu().double()
     c_p, c_q = p.mean(0), q.mean(0)
-    p64, q64, w64 = ((x - c).to(dev) for x, c in ((p, c_p), (q, c_q), (w, 0.0)))
-    p_cpu, q_cpu, w_cpu = (p - c_p).float(), (q - c_q).float(), w.float()  # for drawing minimal sets
+    p64, q64, w64 = (p - c_p).to(dev), (q - c_q).to(dev), w.to(dev)
     p, q, w = p64.float(), q64.float(), w64.float()
+    p_cpu, q_cpu, w_cpu = p.cpu(), q.cpu(), w.cpu()  # for drawing minimal sets (the same tensors on the CPU)
     thr = cfg.inlier_threshold * target_extent
     score_idx = torch.randperm(E, generator=generator)[:cfg.max_score_pairs].to(dev)
     ps, qs = p[score_idx], q[score_idx]
