@@ -61,8 +61,13 @@ def test_reprojection_refinement_recovers_a_known_residual_despite_outliers():
     view = torch.arange(400) % 4
     w2c = torch.linalg.inv(cams.c2w.double())[view]
     K = cams.K.double()[view]
-    xy_t = F._project(X, w2c, K) + 0.1 * torch.randn(400, 2, generator=g, dtype=torch.float64)
-    xy_s = F._project(P, w2c, K) + 0.1 * torch.randn(400, 2, generator=g, dtype=torch.float64)
+
+    def project(Y):  # reference: camera frame, then the pinhole
+        cam = torch.einsum("mij,mj->mi", w2c[:, :3, :3], Y) + w2c[:, :3, 3]
+        return torch.einsum("mij,mj->mi", K, cam / cam[:, 2:3])[:, :2]
+
+    xy_t = project(X) + 0.1 * torch.randn(400, 2, generator=g, dtype=torch.float64)
+    xy_s = project(P) + 0.1 * torch.randn(400, 2, generator=g, dtype=torch.float64)
     bad = torch.arange(400) < 60  # 15 % outliers, pixels far off
     xy_s[bad] += 8 * torch.randn(60, 2, generator=g, dtype=torch.float64)
     D, err = F.refine_reprojection(P, X, xy_s, xy_t, view, cams, threshold=2.0)

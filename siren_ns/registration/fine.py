@@ -284,11 +284,10 @@ def _rotation(w: Tensor) -> Tensor:
     return torch.eye(3, dtype=w.dtype) + a * K + b * (K @ K)
 
 
-def _project(X: Tensor, w2c: Tensor, K: Tensor) -> Tensor:
-    """X: [M, 3] world points, w2c: [M, 4, 4], K: [M, 3, 3] -> [M, 2] pixels."""
-    x = torch.einsum("mij,mj->mi", w2c[:, :3, :3], X) + w2c[:, :3, 3]
-    uv = torch.einsum("mij,mj->mi", K, x / x[:, 2:3].clamp_min(1e-9))
-    return uv[:, :2]
+def _project(X: Tensor, proj: Tensor) -> Tensor:
+    """X: [M, 3] world points, proj: [M, 3, 4] K [R | t] -> [M, 2] pixels."""
+    x = torch.einsum("mij,mj->mi", proj[:, :, :3], X) + proj[:, :, 3]
+    return x[:, :2] / x[:, 2:3].clamp_min(1e-9)
 
 
 def refine_reprojection(p: Tensor, q: Tensor, xy_s: Tensor, xy_t: Tensor, view: Tensor, cams: PinholeCameras,
@@ -301,22 +300,23 @@ def refine_reprojection(p: Tensor, q: Tensor, xy_s: Tensor, xy_t: Tensor, view: 
     the matches' centroid; then `reselect` times again on the matches whose errors are under `threshold` only
     (a Huber loss still lets far outliers pull). -> (D, per-match error [M]: the larger of its two, pixels)
     """
-    w2c_all = torch.linalg.inv(cams.c2w.double())[view]
-    K_all = cams.K.double()[view]
+    # One [3, 4] projection per match: K [R | t] of the pose it was matched in.
+    proj_all = (cams.K.double() @ torch.linalg.inv(cams.c2w.double())[:, :3])[view]
     c = q.mean(0)
 
-    def residuals(x: Tensor, m: Tensor) -> Tensor:
+    def residuals(x: Tensor, m: tuple[Tensor, ...]) -> Tensor:
+        pm, qm, proj, xy_tm, xy_sm = m
         R, t, s = _rotation(x[:3]), x[3:6], torch.exp(x[6])
-        fwd = (p[m] - c) @ R.T * s + c + t
-        back = ((q[m] - c - t) @ R) / s + c
-        return torch.cat((_project(fwd, w2c_all[m], K_all[m]) - xy_t[m],
-                          _project(back, w2c_all[m], K_all[m]) - xy_s[m]), -1)  # [M, 4]
+        fwd = (pm - c) @ R.T * s + c + t
+        back = ((qm - c - t) @ R) / s + c
+        return torch.cat((_project(fwd, proj) - xy_tm, _project(back, proj) - xy_sm), -1)  # [M, 4]
 
     def huber(r: Tensor) -> Tensor:
         n = r.reshape(-1, 2).norm(dim=-1)
         return torch.where(n <= threshold, 0.5 * n * n, threshold * (n - 0.5 * threshold)).sum()
 
-    def solve(x: Tensor, m: Tensor) -> Tensor:
+    def solve(x: Tensor, keep: Tensor) -> Tensor:
+        m = tuple(v[keep] for v in (p, q, proj_all, xy_t, xy_s))
         r = residuals(x, m)
         cost, damping = huber(r), 1e-4
         for _ in range(iterations):
@@ -339,7 +339,7 @@ def refine_reprojection(p: Tensor, q: Tensor, xy_s: Tensor, xy_t: Tensor, view: 
         return x
 
     def errors(x: Tensor) -> Tensor:
-        r = residuals(x, torch.ones(len(p), dtype=torch.bool)).detach()
+        r = residuals(x, (p, q, proj_all, xy_t, xy_s)).detach()
         return torch.maximum(r[:, :2].norm(dim=-1), r[:, 2:].norm(dim=-1))
 
     x = solve(torch.zeros(7, dtype=torch.float64), torch.ones(len(p), dtype=torch.bool))

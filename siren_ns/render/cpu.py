@@ -50,51 +50,73 @@ def _row_spans(means2d: Tensor, conics: Tensor, opacities: Tensor, radii: Tensor
     y0 = torch.maximum(ty0, torch.ceil(m[:, 1] - hy - 0.5)).long()
     y1 = torch.minimum(ty1, torch.floor(m[:, 1] + hy - 0.5)).long()
     nrows = (y1 - y0 + 1).clamp_min(0)
-    gid = torch.arange(m.shape[0], device=m.device).repeat_interleave(nrows)
-    y = y0[gid] + torch.arange(gid.shape[0], device=m.device) - (torch.cumsum(nrows, 0) - nrows).repeat_interleave(nrows)
+    gid = torch.repeat_interleave(nrows)
+    y = y0.index_select(0, gid) + _ranks_within(nrows, gid.shape[0])
     # In row y, ½(a dx² + 2b dx dy + c dy²) <= L with dx = mx - (x + ½), dy = my - (y + ½).
-    dy = m[gid, 1] - y.to(m.dtype) - 0.5
-    ag, bg = a[gid].clamp_min(1e-12), b[gid]
-    disc = (bg * dy) ** 2 - ag * (cc[gid] * dy * dy - 2 * L[gid])
+    per_row = lambda t: t.index_select(0, gid)  # noqa: E731
+    dy = per_row(m[:, 1]) - y.to(m.dtype) - 0.5
+    ag, bg = per_row(a).clamp_min(1e-12), per_row(b)
+    disc = (bg * dy) ** 2 - ag * (per_row(cc) * dy * dy - 2 * per_row(L))
     half = torch.sqrt(disc.clamp_min(0)) / ag
-    mid = m[gid, 0] + bg * dy / ag
-    x0 = torch.maximum(tx0[gid], torch.ceil(mid - half - eps - 0.5)).long()
-    x1 = torch.minimum(tx1[gid], torch.floor(mid + half + eps - 0.5)).long()
+    mid = per_row(m[:, 0]) + bg * dy / ag
+    x0 = torch.maximum(per_row(tx0), torch.ceil(mid - half - eps - 0.5)).long()
+    x1 = torch.minimum(per_row(tx1), torch.floor(mid + half + eps - 0.5)).long()
     ncols = torch.where(disc >= 0, (x1 - x0 + 1).clamp_min(0), torch.zeros_like(x0))
     return gid, y, x0, ncols
 
 
+def _ranks_within(counts: Tensor, total: int) -> Tensor:
+    """0, 1, .., counts[0] - 1, 0, 1, .., counts[1] - 1, ... [total] (total = counts.sum())."""
+    starts = torch.cumsum(counts, 0) - counts
+    return torch.arange(total, device=counts.device) - torch.repeat_interleave(starts, counts, output_size=total)
+
+
 def _expand_rows(gid: Tensor, y: Tensor, x0: Tensor, ncols: Tensor, width: int) -> tuple[Tensor, Tensor]:
     """Row spans -> (gaussian [P], pixel index y * width + x [P]), in row order."""
-    rid = torch.arange(gid.shape[0], device=gid.device).repeat_interleave(ncols)
-    col = torch.arange(rid.shape[0], device=gid.device) - (torch.cumsum(ncols, 0) - ncols).repeat_interleave(ncols)
-    return gid[rid], y[rid] * width + x0[rid] + col
+    total = int(ncols.sum())
+    rid = torch.repeat_interleave(ncols, output_size=total)
+    first_pixel_minus_rank = y * width + x0 - (torch.cumsum(ncols, 0) - ncols)
+    return gid.index_select(0, rid), first_pixel_minus_rank.index_select(0, rid) + torch.arange(total, device=gid.device)
+
+
+def _sort_by_pixel(pix: Tensor, n_pix: int) -> tuple[Tensor, Tensor]:
+    """Stable sort of pixel indices (int32 keys where they fit: about twice as fast on CPU) -> (sorted, order)."""
+    keys = pix.int() if n_pix < 2**31 else pix
+    _, order = torch.sort(keys, stable=True)
+    return pix.index_select(0, order), order
 
 
 def _pair_alpha(means2d: Tensor, conics: Tensor, opacities: Tensor, g: Tensor, pix: Tensor, width: int):
     """Per pair: offset d = mean − pixel centre [P, 2], unclamped o·exp(−σ) [P], and alpha [P]
     (clamped at 0.999, zero where σ < 0 or alpha < 1/255)."""
     dt = means2d.dtype
-    d = means2d[g] - torch.stack((pix % width, torch.div(pix, width, rounding_mode="floor")), -1).to(dt) - 0.5
-    c = conics[g]
-    sigma = 0.5 * (c[:, 0] * d[:, 0] ** 2 + c[:, 2] * d[:, 1] ** 2) + c[:, 1] * d[:, 0] * d[:, 1]
-    raw = opacities[g] * torch.exp(-sigma)
+    # One gather of a [N, 6] table is cheaper than three of its parts.
+    per_pair = torch.cat((means2d, conics, opacities[:, None]), 1).index_select(0, g)
+    px = torch.remainder(pix, width).to(dt)
+    py = torch.div(pix, width, rounding_mode="floor").to(dt)
+    d = torch.stack((per_pair[:, 0] - px - 0.5, per_pair[:, 1] - py - 0.5), -1)
+    dx, dy = d[:, 0], d[:, 1]
+    sigma = 0.5 * (per_pair[:, 2] * dx * dx + per_pair[:, 4] * dy * dy) + per_pair[:, 3] * dx * dy
+    raw = per_pair[:, 5] * torch.exp(-sigma)
     alpha = torch.clamp_max(raw, ALPHA_MAX)
     alpha = torch.where((sigma >= 0) & (alpha >= ALPHA_MIN), alpha, torch.zeros((), dtype=dt))
     return d, raw, alpha
 
 
-def _segments(pix: Tensor) -> tuple[Tensor, Tensor]:
-    """Start index and length of each run of equal values in sorted `pix`."""
-    _, counts = torch.unique_consecutive(pix, return_counts=True)
-    return torch.cumsum(counts, 0) - counts, counts
+def _pixel_exclusive_cumsum(x: Tensor, pix: Tensor, n_pix: int) -> Tensor:
+    """Exclusive cumulative sum of x [P] (float64) within each pixel's run of sorted `pix` [P] -> [P]."""
+    excl = torch.cumsum(x, 0) - x
+    per_pixel = x.new_zeros(n_pix).index_add_(0, pix, x)
+    before_pixel = torch.cumsum(per_pixel, 0) - per_pixel
+    return excl - before_pixel.index_select(0, pix)
 
 
 def _contributing_pairs(means2d, conics, opacities, rows, width: int, height: int, budget: int):
     """(gaussian, pixel) pairs that contribute, found chunk by chunk in depth order so that
     pixels whose transmittance is spent stop costing anything (heavy overdraw).
 
-    rows: output of `_row_spans` (depth-ordered). -> (g [P], pix [P]) in depth order per pixel.
+    rows: output of `_row_spans` (depth-ordered), its Gaussians indexing means2d, conics and opacities.
+    -> (g [P], pix [P]) in depth order per pixel.
     """
     gid, y, x0, ncols = rows
     n_pix = width * height
@@ -116,27 +138,20 @@ def _contributing_pairs(means2d, conics, opacities, rows, width: int, height: in
         live_row = (cn > 0) & (open_cs[cy, (lo + cn).clamp_max(width)] - open_cs[cy, lo] > 0)
         g, pix = _expand_rows(cg[live_row], cy[live_row], cx0[live_row], cn[live_row], width)
         _, _, alpha = _pair_alpha(means2d, conics, opacities, g, pix, width)
-        ok = (alpha > 0) & ~done[pix]
-        g, pix, alpha = g[ok], pix[ok], alpha[ok]
-        pix, order = torch.sort(pix, stable=True)
-        g, alpha = g[order], alpha[order]
-        seg_start, seg_counts = _segments(pix)
+        ok = ((alpha > 0) & ~done.index_select(0, pix)).nonzero().squeeze(-1)
+        g, pix, alpha = g.index_select(0, ok), pix.index_select(0, ok), alpha.index_select(0, ok)
+        pix, order = _sort_by_pixel(pix, n_pix)
+        g, alpha = g.index_select(0, order), alpha.index_select(0, order)
         log1m = torch.log1p(-alpha.to(torch.float64))
-        T = torch.exp(log_T[pix] + _segment_cumsum_exclusive(log1m, seg_start, seg_counts))
+        T = torch.exp(log_T.index_select(0, pix) + _pixel_exclusive_cumsum(log1m, pix, n_pix))
         alive = T * (1 - alpha) > TRANSMITTANCE_MIN
         done[pix[~alive]] = True
         log_T.index_add_(0, pix[alive], log1m[alive])
         kept_g.append(g[alive])
         kept_pix.append(pix[alive])
     g, pix = torch.cat(kept_g), torch.cat(kept_pix)
-    pix, order = torch.sort(pix, stable=True)
-    return g[order], pix
-
-
-def _segment_cumsum_exclusive(x: Tensor, seg_start: Tensor, seg_counts: Tensor) -> Tensor:
-    """Exclusive cumulative sum within consecutive segments. x: [P] float64 -> [P]."""
-    excl = torch.cumsum(x, 0) - x
-    return excl - excl[seg_start].repeat_interleave(seg_counts)
+    pix, order = _sort_by_pixel(pix, n_pix)
+    return g.index_select(0, order), pix
 
 
 class _Composite(torch.autograd.Function):
@@ -159,15 +174,15 @@ class _Composite(torch.autograd.Function):
             return image, acc
         ctx.empty = False
         d, raw, alpha = _pair_alpha(means2d, conics, opacities, g, pix, width)
-        seg_start, seg_counts = _segments(pix)
-        T = torch.exp(_segment_cumsum_exclusive(torch.log1p(-alpha.to(torch.float64)), seg_start, seg_counts)).to(dt)
+        n_pix = height * width
+        T = torch.exp(_pixel_exclusive_cumsum(torch.log1p(-alpha.to(torch.float64)), pix, n_pix)).to(dt)
         w = alpha * T
         w = torch.where(T * (1 - alpha) > TRANSMITTANCE_MIN, w, torch.zeros((), dtype=dt))
-        image.index_add_(0, pix, w[:, None] * values[g])
+        image.index_add_(0, pix, w[:, None] * values.index_select(0, g))
         acc.index_add_(0, pix, w)
         # dα/dσ and dα/do vanish where alpha was clamped or rejected.
         live = (alpha > 0) & (raw < ALPHA_MAX)
-        ctx.save_for_backward(means2d, conics, opacities, values, g, pix, d, alpha, T, w, live, seg_start, seg_counts)
+        ctx.save_for_backward(means2d, conics, opacities, values, g, pix, d, alpha, T, w, live)
         ctx.absgrad_buf = absgrad_buf
         return image, acc
 
@@ -175,31 +190,34 @@ class _Composite(torch.autograd.Function):
     def backward(ctx, d_image, d_acc):
         if ctx.empty:
             return tuple(torch.zeros_like(t) for t in ctx.saved_tensors) + (None,) * 5
-        means2d, conics, opacities, values, g, pix, d, alpha, T, w, live, seg_start, seg_counts = ctx.saved_tensors
-        dI = d_image[pix]  # [P, D]
-        val = values[g]
-        e = (dI * val).sum(-1) + d_acc[pix]
+        means2d, conics, opacities, values, g, pix, d, alpha, T, w, live = ctx.saved_tensors
+        dI = d_image.index_select(0, pix)  # [P, D]
+        e = (dI * values.index_select(0, g)).sum(-1) + d_acc.index_select(0, pix)
         ew = (e * w).to(torch.float64)
-        # Σ_{k>i} e_k w_k within the pixel: segment total minus inclusive prefix.
-        incl = _segment_cumsum_exclusive(ew, seg_start, seg_counts) + ew
-        total = incl[seg_start + seg_counts - 1].repeat_interleave(seg_counts)
+        # Σ_{k>i} e_k w_k within the pixel: the pixel's total minus the inclusive prefix.
+        n_pix = d_acc.shape[0]
+        incl = _pixel_exclusive_cumsum(ew, pix, n_pix) + ew
+        total = ew.new_zeros(n_pix).index_add_(0, pix, ew).index_select(0, pix)
         suffix = (total - incl).to(w.dtype)
         d_alpha = (e * T * (w > 0) - suffix / (1 - alpha)) * live
         # α = o exp(−σ): ∂α/∂o = α/o, ∂α/∂σ = −α.
-        op = opacities[g]
-        d_op = d_alpha * alpha / op
+        c_o = torch.cat((conics, opacities[:, None]), 1).index_select(0, g)
         d_sigma = -d_alpha * alpha
-        c = conics[g]
         dx, dy = d[:, 0], d[:, 1]
-        d_m2d = torch.stack((c[:, 0] * dx + c[:, 1] * dy, c[:, 2] * dy + c[:, 1] * dx), -1) * d_sigma[:, None]
-        d_con = torch.stack((0.5 * dx * dx, dx * dy, 0.5 * dy * dy), -1) * d_sigma[:, None]
+        # One scatter of [P, 6] per-pair gradients (means2d, conics, opacity) instead of three.
+        dxs, dys = dx * d_sigma, dy * d_sigma
+        per_pair = torch.empty(len(g), 6, dtype=dxs.dtype)
+        per_pair[:, 0] = c_o[:, 0] * dxs + c_o[:, 1] * dys
+        per_pair[:, 1] = c_o[:, 2] * dys + c_o[:, 1] * dxs
+        per_pair[:, 2] = 0.5 * dx * dxs
+        per_pair[:, 3] = dx * dys
+        per_pair[:, 4] = 0.5 * dy * dys
+        per_pair[:, 5] = d_alpha * alpha / c_o[:, 3]
         if ctx.absgrad_buf is not None:
-            ctx.absgrad_buf.index_add_(0, g, d_m2d.abs())
-        grad_m2d = torch.zeros_like(means2d).index_add_(0, g, d_m2d)
-        grad_con = torch.zeros_like(conics).index_add_(0, g, d_con)
-        grad_op = torch.zeros_like(opacities).index_add_(0, g, d_op)
+            ctx.absgrad_buf.index_add_(0, g, per_pair[:, :2].abs())
+        grads = per_pair.new_zeros(len(means2d), 6).index_add_(0, g, per_pair)
         grad_val = torch.zeros_like(values).index_add_(0, g, w[:, None] * dI)
-        return grad_m2d, grad_con, grad_op, grad_val, None, None, None, None, None
+        return grads[:, :2], grads[:, 2:5], grads[:, 5], grad_val, None, None, None, None, None
 
 
 def composite(
@@ -232,16 +250,17 @@ def composite(
         # Depth order first; stable sorts by pixel below keep it within each pixel.
         ids = ids[torch.sort(depths[ids], stable=True).indices]
         m2d, con, op = means2d[ids], conics[ids], opacities[ids]
-        rows = _row_spans(m2d, con, op, radii[ids], width, height, tile_size)
-        n_pairs = int(rows[3].sum())
+        local_row, y, x0, ncols = _row_spans(m2d, con, op, radii[ids], width, height, tile_size)
+        rows = (ids.index_select(0, local_row), y, x0, ncols)
+        n_pairs = int(ncols.sum())
         # The visibility pass pays off under heavy overdraw (pairs hidden behind saturated pixels)
         # and bounds memory; otherwise one pass over all candidates is faster.
         if n_pairs <= pair_budget or (n_pairs <= 8 * pair_budget and n_pairs < OVERDRAW_FOR_VISIBILITY_PASS * width * height):
-            local, pix = _expand_rows(*rows, width)
-            pix, order = torch.sort(pix, stable=True)
-            local = local[order]
+            g, pix = _expand_rows(*rows, width)
+            pix, order = _sort_by_pixel(pix, width * height)
+            g = g.index_select(0, order)
         else:
-            local, pix = _contributing_pairs(m2d, con, op, rows, width, height, pair_budget)
-        g = ids[local]
+            g, pix = _contributing_pairs(means2d.detach(), conics.detach(), opacities.detach(), rows, width, height,
+                                         pair_budget)
     image, acc = _Composite.apply(means2d, conics, opacities, values.to(means2d.dtype), g, pix, width, height, means2d_absgrad)
     return image.reshape(height, width, D), acc.reshape(height, width, 1)
