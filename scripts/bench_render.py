@@ -4,15 +4,26 @@ and 128²/256² images. CPU: our pure-torch path; CUDA: gsplat (and our torch pa
 
     .venv/bin/python scripts/bench_render.py                # CPU
     python scripts/bench_render.py --device cuda            # GPU machine: gsplat + torch path
+    .venv/bin/python scripts/bench_render.py --baseline-rev 69cb3ac --forward-only
+
+--baseline-rev REV times our torch path against the compositing (`siren_ns/render/cpu.py`) of git revision
+REV in the same process, alternating the two step by step, so that a host whose speed drifts between runs
+still gives a fair ratio (the median of the per-pair ratios).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import importlib.util
 import json
 import platform
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import torch
 
@@ -43,35 +54,79 @@ def make_scene(n: int, size: int, radius_px: float, device: str, seed: int = 0):
     return [t.to(device) for t in (means, quats, scales, opacities, sh, viewmats, K, target)]
 
 
-def time_one(n, size, backend, device, repeats, radius_px=8.0):
+def compositing_at(rev: str):
+    """The module `siren_ns/render/cpu.py` as it was at git revision `rev`."""
+    root = Path(__file__).resolve().parents[1]
+    src = subprocess.run(["git", "-C", str(root), "show", f"{rev}:siren_ns/render/cpu.py"], check=True,
+                         capture_output=True, text=True).stdout
+    with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as f:
+        f.write(src)
+    spec = importlib.util.spec_from_file_location(f"cpu_at_{rev}", f.name)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    Path(f.name).unlink()
+    return module
+
+
+@contextlib.contextmanager
+def compositing(module):
+    """`rasterize`'s torch path composites with `module` (None: the shipped one) inside the block."""
+    rast = sys.modules["siren_ns.render.rasterize"]
+    shipped = rast.cpu
+    rast.cpu = module or shipped
+    try:
+        yield
+    finally:
+        rast.cpu = shipped
+
+
+def _timed(step, device) -> float:
+    if device == "cuda":
+        torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    step()
+    if device == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter() - t0
+
+
+def time_one(n, size, backend, device, repeats, radius_px=8.0, forward_only=False, baseline=None):
     means, quats, scales, opacities, sh, viewmats, K, target = make_scene(n, size, radius_px, device)
-    params = [t.clone().requires_grad_() for t in (means, quats, scales, opacities, sh)]
+    params = [t.clone().requires_grad_(not forward_only) for t in (means, quats, scales, opacities, sh)]
 
     def step():
-        out = rasterize(*params, viewmats, K, size, size, sh_degree=3, backend=backend)
-        loss = (out.rgb - target).abs().mean() + out.depth.mean() * 1e-3
-        loss.backward()
-        for p in params:
-            p.grad = None
+        with torch.set_grad_enabled(not forward_only):
+            out = rasterize(*params, viewmats, K, size, size, sh_degree=3, backend=backend)
+            if not forward_only:
+                loss = (out.rgb - target).abs().mean() + out.depth.mean() * 1e-3
+                loss.backward()
+                for p in params:
+                    p.grad = None
         return out
 
     out = step()  # warm-up (and gsplat's JIT compile)
-    times = []
-    for _ in range(repeats):
-        if device == "cuda":
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        step()
-        if device == "cuda":
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - t0)
+    times, base_times = [], []
+    for i in range(repeats):
+        if baseline is None:
+            times.append(_timed(step, device))
+            continue
+        pair = {}
+        for which in (("baseline", "shipped") if i % 2 == 0 else ("shipped", "baseline")):  # alternate the order
+            with compositing(baseline if which == "baseline" else None):
+                pair[which] = _timed(step, device)
+        times.append(pair["shipped"])
+        base_times.append(pair["baseline"])
     radii = out.info["radii"]
     radii = radii[radii > 0].float()
-    return {
+    row = {
         "n": n, "size": size, "backend": backend, "device": device,
         "seconds": statistics.median(times), "mean_radius_px": radii.mean().item(),
         "coverage": out.alpha.mean().item(),
     }
+    if base_times:
+        row["baseline_seconds"] = statistics.median(base_times)
+        row["ratio"] = statistics.median(b / t for b, t in zip(base_times, times))
+    return row
 
 
 def device_name(device: str) -> str:
@@ -87,15 +142,24 @@ def main() -> None:
     ap.add_argument("--counts", nargs="+", type=int, default=[10_000, 100_000])
     ap.add_argument("--sizes", nargs="+", type=int, default=[128, 256])
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--forward-only", action="store_true", help="time renders without the backward pass")
+    ap.add_argument("--baseline-rev", help="also time the torch path with the compositing of this git revision")
     ap.add_argument("--json", help="also write the results to this file")
     args = ap.parse_args()
     backends = args.backends or (["gsplat", "torch"] if args.device == "cuda" else ["torch"])
-    rows = [time_one(n, s, b, args.device, args.repeats) for b in backends for n in args.counts for s in args.sizes]
-    print(f"device: {device_name(args.device)}; torch {torch.__version__}; median of {args.repeats}, forward+backward")
-    print("| backend | Gaussians | image | mean 3σ radius (px) | coverage | fwd+bwd (s) |")
-    print("|---|---:|---:|---:|---:|---:|")
+    baseline = compositing_at(args.baseline_rev) if args.baseline_rev else None
+    rows = [time_one(n, s, b, args.device, args.repeats, forward_only=args.forward_only,
+                     baseline=baseline if b == "torch" else None)
+            for b in backends for n in args.counts for s in args.sizes]
+    what = "forward" if args.forward_only else "fwd+bwd"
+    print(f"device: {device_name(args.device)}; torch {torch.__version__}; median of {args.repeats}, {what}")
+    extra = f" {args.baseline_rev} (s) | ratio |" if baseline else ""
+    print(f"| backend | Gaussians | image | mean 3σ radius (px) | coverage | {what} (s) |{extra}")
+    print("|---|---:|---:|---:|---:|---:|" + ("---:|---:|" if baseline else ""))
     for r in rows:
-        print(f"| {r['backend']} | {r['n']:,} | {r['size']}² | {r['mean_radius_px']:.1f} | {r['coverage']:.2f} | {r['seconds']:.4f} |")
+        tail = f" {r['baseline_seconds']:.4f} | {r['ratio']:.2f}x |" if "ratio" in r else (" | |" if baseline else "")
+        print(f"| {r['backend']} | {r['n']:,} | {r['size']}² | {r['mean_radius_px']:.1f} | {r['coverage']:.2f} | "
+              f"{r['seconds']:.4f} |{tail}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"device": device_name(args.device), "rows": rows}, f, indent=2)

@@ -168,6 +168,8 @@ def test_bad_inputs_fail_before_training_and_write_nothing(fused, finetuned, tmp
     assert e.value.code.startswith("ns-siren-finetune: ") and "\n" not in e.value.code
     with pytest.raises(FinetuneError, match="nope.yml: run config does not exist"):
         run(_cfg(tmp_path / "nope.yml", out))
+    with pytest.raises(FinetuneError, match=r"a.ply: a Gaussian map file, not a nerfstudio run's config.yml"):
+        run(_cfg(root / "a.ply", out))
     with pytest.raises(FinetuneError, match="--submaps 5: the fused run has 2 submaps"):
         run(_cfg(config, out, submaps=(5,)))
     with pytest.raises(FinetuneError, match="no view is usable"):

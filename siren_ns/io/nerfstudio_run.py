@@ -66,11 +66,20 @@ def _construct_plain(loader: PlainLoader, node: yaml.Node):
 PlainLoader.add_constructor(None, _construct_plain)
 
 
+MAP_SUFFIXES = (".ply", ".splat")
+"""Map files, which read_run_config names as such rather than failing to parse them as YAML."""
+
+
 def read_run_config(config_path) -> dict:
     """config.yml of a nerfstudio run as plain data (dicts, lists, str/int/float/bool/None)."""
     path = Path(config_path)
     if not path.is_file():
         raise MapReadError(path, "run config does not exist" if not path.exists() else "run config is not a file")
+    with path.open("rb") as f:
+        head = f.read(4)
+    if head == b"ply\n" or head == b"ply\r" or path.suffix.lower() in MAP_SUFFIXES:
+        raise MapReadError(path, "a Gaussian map file, not a nerfstudio run's config.yml (a run is named by its "
+                                 "config.yml: <output-dir>/<experiment>/<method>/<timestamp>/config.yml)")
     try:
         data = yaml.load(path.read_text(encoding="utf-8"), Loader=PlainLoader)  # noqa: S506 - SafeLoader subclass
     except (yaml.YAMLError, UnicodeDecodeError) as e:
