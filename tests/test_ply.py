@@ -81,6 +81,33 @@ def test_reads_big_endian_and_ascii(tmp_path):
         assert m.means.tolist() == [[0, 1, 2], [14, 15, 16]] and m.quats[1].tolist() == [24, 25, 26, 27]
 
 
+def test_reads_2d_gaussian_splatting_surfels_as_flat_discs(tmp_path):
+    """2DGS writes 3DGS's columns with two scales: the disc spans the rotation's first two axes."""
+    g = torch.Generator().manual_seed(0)
+    n = 40
+    cols = {"x": torch.randn(n, generator=g), "y": torch.randn(n, generator=g), "z": torch.randn(n, generator=g)}
+    cols.update({f"f_dc_{i}": torch.rand(n, generator=g) for i in range(3)})
+    cols["opacity"] = torch.randn(n, generator=g)
+    su, sv = torch.rand(n, generator=g) - 3, torch.rand(n, generator=g) - 4
+    cols["scale_0"], cols["scale_1"] = su, sv
+    q = torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1)
+    cols.update({f"rot_{i}": q[:, i] for i in range(4)})
+    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {n}\n" + "".join(
+        f"property float {k}\n" for k in cols) + "end_header\n"
+    rows = torch.stack(list(cols.values()), 1).numpy().astype("<f4")
+    (tmp_path / "surfels.ply").write_bytes(header.encode() + rows.tobytes())
+    m = read_ply(tmp_path / "surfels.ply")
+    assert m.extra.get("surfels") and torch.equal(m.log_scales[:, :2], torch.stack((su, sv), 1))
+    thin = torch.minimum(su, sv).exp() * 0.01
+    assert torch.allclose(m.log_scales[:, 2].exp(), thin, rtol=1e-5)
+    from siren_ns.geometry.quaternions import quat_to_rotmat
+
+    R = quat_to_rotmat(m.quats.double())
+    cov = R @ torch.diag_embed(m.log_scales.double().exp() ** 2) @ R.transpose(1, 2)
+    normal = torch.linalg.eigh(cov).eigenvectors[:, :, 0]  # the shortest axis
+    assert ((normal * R[:, :, 2]).sum(-1).abs() > 1 - 1e-9).all()
+
+
 def _write_good(tmp_path, **kw):
     p = tmp_path / "good.ply"
     write_ply(random_map(20, **kw), p)

@@ -272,6 +272,8 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
             raise RegisterError(f"{p}: the map {why}; nothing was written")
         console.print(f"read {p}: {len(maps[-1]):,} Gaussians"
                       + (f", '{maps[-1].encoder}' features" if maps[-1].features is not None else ", no features"))
+        if maps[-1].extra.get("surfels"):
+            console.print(f"{p}: a 2D Gaussian Splatting map (two scales): its surfels are read as flat 3D Gaussians")
         rounding = maps[-1].extra.get("position_rounding", 0.0)
         if rounding and rounding > 1e-4 * (extent := maps[-1].robust_extent()):
             console.print(f"[yellow]{p}: its double-precision positions, read as float32, moved by up to "

@@ -2,7 +2,8 @@
 
 Vertex properties (float32): x y z, nx ny nz (zeros), f_dc_0..2, f_rest_0..3K-1 (channel-major:
 f_rest_{c*K + k} is coefficient k of colour channel c), opacity (logit), scale_0..2 (log),
-rot_0..3 (wxyz). Maps with degree-0 colour may instead carry uchar red green blue. PlayCanvas's compressed
+rot_0..3 (wxyz). Maps with degree-0 colour may instead carry uchar red green blue; 2D Gaussian Splatting's
+surfel maps carry scale_0..1 only (read as flat discs, `SURFEL_LOG_THICKNESS`). PlayCanvas's compressed
 .ply (SuperSplat, splat-transform: `compressed_ply`) is read too.
 
 Per-Gaussian semantic features travel in extra columns `feat_0..feat_{D-1}` (float32), with
@@ -31,6 +32,9 @@ _PLY_TYPES = {
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
 }
 ENCODER_COMMENT = "siren_ns_encoder"
+SURFEL_LOG_THICKNESS = float(np.log(1e-2))
+"""A 2D Gaussian Splatting map (two scales, the disc's normal the rotation's third axis) is read as flat 3D
+Gaussians: the third axis gets this log-scale relative to the disc's smaller one (1 %)."""
 
 
 def _parse_header(path: Path, raw: bytes):
@@ -171,7 +175,12 @@ def gaussian_map_from_columns(cols: dict, comments: list[str], path: Path, drop_
         raise MapReadError(path, f"{len(rest_names)} f_rest_* properties match no SH degree (0, 9, 24 or 45 expected)") from None
     rest = _stack(cols, rest_names, path).reshape(n, 3, k).transpose(0, 2, 1) if k else np.zeros((n, 0, 3), np.float32)
     opacity = _stack(cols, ["opacity"], path)
-    scales = _stack(cols, ["scale_0", "scale_1", "scale_2"], path)
+    surfels = "scale_0" in cols and "scale_1" in cols and "scale_2" not in cols
+    if surfels:
+        scales = _stack(cols, ["scale_0", "scale_1"], path)
+        scales = np.concatenate((scales, scales.min(1, keepdims=True) + SURFEL_LOG_THICKNESS), 1)
+    else:
+        scales = _stack(cols, ["scale_0", "scale_1", "scale_2"], path)
     rots = _stack(cols, ["rot_0", "rot_1", "rot_2", "rot_3"], path)
     feat_names = _numbered(cols, "feat_")
     feats = _stack(cols, feat_names, path) if feat_names else None
@@ -187,7 +196,7 @@ def gaussian_map_from_columns(cols: dict, comments: list[str], path: Path, drop_
         features=None if feats is None else torch.from_numpy(feats),
         source=str(path),
         encoder=encoder if feats is not None else None,
-        extra=_rounding_note(cols, means),
+        extra={**_rounding_note(cols, means), **({"surfels": True} if surfels else {})},
     )
     return drop_or_refuse_invalid(gmap, path, drop_invalid)
 
