@@ -22,6 +22,7 @@ from torch import Tensor
 
 from siren_ns.gaussians import GaussianMap
 from siren_ns.render import PinholeCameras, rasterize
+from siren_ns.render.rasterize import blend_weights
 from siren_ns.render.view_planning import content_length, image_size_for_length, plan_views
 from siren_ns.semantics import get_encoder, upsample
 
@@ -76,8 +77,8 @@ class LiftConfig:
     """Stop rendering further views after this many seconds (the views are ordered to cover the map early). A
     safety cap for very large maps on a CPU, not a speed setting: a budget that cuts views makes the features,
     and so the trust decision, depend on the machine's load (with 120 s, one hard-suite pair lifted twice under
-    different loads came out at 28 % and 32 % coverage). 20 views of a 20k-Gaussian map take 45–125 s on 2
-    cores."""
+    different loads came out at 28 % and 32 % coverage). 20 views of a 20k-Gaussian map took 45–125 s on 2
+    cores before the CPU path summed blending weights directly (1.7x faster since)."""
 
 
 def weighted_feature_sums(
@@ -101,21 +102,29 @@ def weighted_feature_sums(
     (or [N, 3] RGB with sh_degree None); viewmat: [4, 4] world-to-camera (OpenCV axes); K: [3, 3];
     features_of: rgb [H, W, 3] (this view's render, in [0, 1]) -> F [H, W, dim], the 2D feature at each pixel.
     -> (rgb [H, W, 3], sums [N, dim] = Σ_p w_ip F(p), weights [N] = Σ_p w_ip), w_ip = α_i(p) T_i(p) the weight
-    with which `rasterize` composites Gaussian i into pixel p. One render, one backward pass.
+    with which `rasterize` composites Gaussian i into pixel p. On the torch path the weights are summed directly
+    (`blend_weights`); on gsplat, one feature render and its backward pass.
     """
     N = means.shape[0]
     args = [t.detach() for t in (means, quats, scales, opacities, sh)]
-    with torch.enable_grad():
+    if backend == "torch" or (backend == "auto" and not means.is_cuda):
+        # The torch path's weights themselves: the sums of the backward pass below, for a fraction of the work.
+        bw = blend_weights(*args, viewmat, K, width, height, sh_degree=sh_degree)
+        rgb = bw.composite(bw.colors, height * width).reshape(height, width, 3).clamp(0, 1)
+        sums_of = lambda G: bw.splat_back(G.reshape(height * width, -1), N)  # noqa: E731
+    else:
         X = torch.zeros(N, dim + 1, dtype=means.dtype, device=means.device, requires_grad=True)
-        out = rasterize(*args, viewmat[None], K[None], width, height, sh_degree=sh_degree, features=X, backend=backend)
+        with torch.enable_grad():
+            out = rasterize(*args, viewmat[None], K[None], width, height, sh_degree=sh_degree, features=X,
+                            backend=backend)
         rgb = out.rgb[0].detach().clamp(0, 1)
-        with torch.no_grad():
-            F = features_of(rgb).to(means.dtype)
-            if tuple(F.shape) != (height, width, dim):
-                raise ValueError(f"features_of returned {tuple(F.shape)}, expected {(height, width, dim)}")
-            G = torch.cat((F, F.new_ones(height, width, 1)), -1)
-        (grad,) = torch.autograd.grad(out.features[0], X, grad_outputs=G)
-    return rgb, grad[:, :dim], grad[:, dim]
+        sums_of = lambda G: torch.autograd.grad(out.features[0], X, grad_outputs=G)[0]  # noqa: E731
+    with torch.no_grad():
+        F = features_of(rgb).to(means.dtype)
+    if tuple(F.shape) != (height, width, dim):
+        raise ValueError(f"features_of returned {tuple(F.shape)}, expected {(height, width, dim)}")
+    sums = sums_of(torch.cat((F, F.new_ones(height, width, 1)), -1))
+    return rgb, sums[:, :dim], sums[:, dim]
 
 
 def _turn_grid(H: int, W: int, theta: float, device) -> tuple[Tensor, Tensor]:

@@ -111,6 +111,16 @@ def _pixel_exclusive_cumsum(x: Tensor, pix: Tensor, n_pix: int) -> Tensor:
     return excl - before_pixel.index_select(0, pix)
 
 
+def _pair_weights(means2d: Tensor, conics: Tensor, opacities: Tensor, g: Tensor, pix: Tensor, width: int, height: int):
+    """`_pair_alpha`'s (d, raw, alpha), the transmittance T before each pair and its blending weight w = α T (0 from
+    the pair that would take T below 1e-4 on) [P]; pairs sorted by pixel, depth-ordered within each."""
+    dt = means2d.dtype
+    d, raw, alpha = _pair_alpha(means2d, conics, opacities, g, pix, width)
+    T = torch.exp(_pixel_exclusive_cumsum(torch.log1p(-alpha.to(torch.float64)), pix, height * width)).to(dt)
+    w = torch.where(T * (1 - alpha) > TRANSMITTANCE_MIN, alpha * T, torch.zeros((), dtype=dt))
+    return d, raw, alpha, T, w
+
+
 def _contributing_pairs(means2d, conics, opacities, rows, width: int, height: int, budget: int):
     """(gaussian, pixel) pairs that contribute, found chunk by chunk in depth order so that
     pixels whose transmittance is spent stop costing anything (heavy overdraw).
@@ -173,11 +183,7 @@ class _Composite(torch.autograd.Function):
             ctx.save_for_backward(means2d, conics, opacities, values)
             return image, acc
         ctx.empty = False
-        d, raw, alpha = _pair_alpha(means2d, conics, opacities, g, pix, width)
-        n_pix = height * width
-        T = torch.exp(_pixel_exclusive_cumsum(torch.log1p(-alpha.to(torch.float64)), pix, n_pix)).to(dt)
-        w = alpha * T
-        w = torch.where(T * (1 - alpha) > TRANSMITTANCE_MIN, w, torch.zeros((), dtype=dt))
+        d, raw, alpha, T, w = _pair_weights(means2d, conics, opacities, g, pix, width, height)
         image.index_add_(0, pix, w[:, None] * values.index_select(0, g))
         acc.index_add_(0, pix, w)
         # dα/dσ and dα/do vanish where alpha was clamped or rejected.
@@ -220,6 +226,28 @@ class _Composite(torch.autograd.Function):
         return grads[:, :2], grads[:, 2:5], grads[:, 5], grad_val, None, None, None, None, None
 
 
+@torch.no_grad()
+def _pairs(means2d, conics, opacities, depths, radii, width: int, height: int, tile_size: int, pair_budget: int):
+    """The (gaussian [P], pixel y * width + x [P]) pairs to composite, sorted by pixel, depth-ordered within each
+    (see `composite`)."""
+    ids = ((radii > 0) & (opacities >= ALPHA_MIN)).nonzero().squeeze(-1)
+    # Depth order first; stable sorts by pixel below keep it within each pixel.
+    ids = ids[torch.sort(depths[ids], stable=True).indices]
+    m2d, con, op = means2d[ids], conics[ids], opacities[ids]
+    local_row, y, x0, ncols = _row_spans(m2d, con, op, radii[ids], width, height, tile_size)
+    rows = (ids.index_select(0, local_row), y, x0, ncols)
+    n_pairs = int(ncols.sum())
+    # The visibility pass pays off under heavy overdraw (pairs hidden behind saturated pixels)
+    # and bounds memory; otherwise one pass over all candidates is faster.
+    if n_pairs <= pair_budget or (n_pairs <= 8 * pair_budget and n_pairs < OVERDRAW_FOR_VISIBILITY_PASS * width * height):
+        g, pix = _expand_rows(*rows, width)
+        pix, order = _sort_by_pixel(pix, width * height)
+        g = g.index_select(0, order)
+    else:
+        g, pix = _contributing_pairs(means2d, conics, opacities, rows, width, height, pair_budget)
+    return g, pix
+
+
 def composite(
     means2d: Tensor,
     conics: Tensor,
@@ -245,22 +273,20 @@ def composite(
     -> (image [H, W, D], alpha [H, W, 1]), both differentiable w.r.t. means2d, conics, opacities, values.
     """
     D = values.shape[-1]
-    with torch.no_grad():
-        ids = ((radii > 0) & (opacities >= ALPHA_MIN)).nonzero().squeeze(-1)
-        # Depth order first; stable sorts by pixel below keep it within each pixel.
-        ids = ids[torch.sort(depths[ids], stable=True).indices]
-        m2d, con, op = means2d[ids], conics[ids], opacities[ids]
-        local_row, y, x0, ncols = _row_spans(m2d, con, op, radii[ids], width, height, tile_size)
-        rows = (ids.index_select(0, local_row), y, x0, ncols)
-        n_pairs = int(ncols.sum())
-        # The visibility pass pays off under heavy overdraw (pairs hidden behind saturated pixels)
-        # and bounds memory; otherwise one pass over all candidates is faster.
-        if n_pairs <= pair_budget or (n_pairs <= 8 * pair_budget and n_pairs < OVERDRAW_FOR_VISIBILITY_PASS * width * height):
-            g, pix = _expand_rows(*rows, width)
-            pix, order = _sort_by_pixel(pix, width * height)
-            g = g.index_select(0, order)
-        else:
-            g, pix = _contributing_pairs(means2d.detach(), conics.detach(), opacities.detach(), rows, width, height,
-                                         pair_budget)
+    g, pix = _pairs(means2d, conics, opacities, depths, radii, width, height, tile_size, pair_budget)
     image, acc = _Composite.apply(means2d, conics, opacities, values.to(means2d.dtype), g, pix, width, height, means2d_absgrad)
     return image.reshape(height, width, D), acc.reshape(height, width, 1)
+
+
+@torch.no_grad()
+def blend_weights(means2d: Tensor, conics: Tensor, opacities: Tensor, depths: Tensor, radii: Tensor, width: int,
+                  height: int, tile_size: int = TILE_SIZE, pair_budget: int = 1_000_000) -> tuple[Tensor, Tensor, Tensor]:
+    """The weights with which `composite` blends each Gaussian into each pixel, without compositing anything.
+
+    Inputs as `composite`'s. -> (gaussian [P], pixel y * width + x [P], weight w = α T [P]), the pairs with w > 0;
+    Σ over a Gaussian's pairs of w F(pix) is the gradient of Σ_p <F(p), composited(p)> w.r.t. its channels.
+    """
+    g, pix = _pairs(means2d, conics, opacities, depths, radii, width, height, tile_size, pair_budget)
+    w = _pair_weights(means2d, conics, opacities, g, pix, width, height)[4]
+    keep = (w > 0).nonzero().squeeze(-1)
+    return g.index_select(0, keep), pix.index_select(0, keep), w.index_select(0, keep)

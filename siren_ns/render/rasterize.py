@@ -151,6 +151,45 @@ def rasterize(
     )
 
 
+@dataclass
+class BlendWeights:
+    """One camera's (Gaussian, pixel) pairs with a blending weight w = α T > 0, as the torch path composites them."""
+
+    gaussian: Tensor
+    """[P] index of the Gaussian."""
+    pixel: Tensor
+    """[P] pixel index y * width + x."""
+    weight: Tensor
+    """[P] its blending weight."""
+    colors: Tensor
+    """[N, 3] the Gaussians' colours seen from this camera (SH evaluated), for compositing the RGB."""
+
+    def composite(self, values: Tensor, n_pixels: int) -> Tensor:
+        """Σ over a pixel's pairs of w · values[gaussian]: values [N, D] -> [n_pixels, D]."""
+        out = values.new_zeros(n_pixels, values.shape[-1])
+        return out.index_add_(0, self.pixel, self.weight[:, None] * values.index_select(0, self.gaussian))
+
+    def splat_back(self, image_values: Tensor, n_gaussians: int) -> Tensor:
+        """Σ over a Gaussian's pairs of w · image_values[pixel]: [n_pixels, D] -> [N, D] (the gradient of
+        Σ_p <image_values(p), composited(p)> with respect to per-Gaussian channels)."""
+        out = image_values.new_zeros(n_gaussians, image_values.shape[-1])
+        return out.index_add_(0, self.gaussian, self.weight[:, None] * image_values.index_select(0, self.pixel))
+
+
+@torch.no_grad()
+def blend_weights(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, sh: Tensor, viewmat: Tensor,
+                  K: Tensor, width: int, height: int, sh_degree: Optional[int] = None, eps2d: float = 0.3,
+                  near_plane: float = 0.01, far_plane: float = 1e10) -> BlendWeights:
+    """The torch path's blending weights for one camera (viewmat [4, 4], K [3, 3]; the rest as `rasterize`), with
+    no compositing and no autograd: what a backward pass through a feature render would give, for less."""
+    quats = torch.nn.functional.normalize(quats, dim=-1)
+    radii, means2d, depths, conics, _ = _project(means, quats, scales, viewmat[None], K[None], width, height, eps2d,
+                                                 near_plane, far_plane)
+    g, pix, w = cpu.blend_weights(means2d[0], conics[0], opacities, depths[0], radii[0], width, height)
+    colors = sh if sh_degree is None else _sh_colors(means, sh, sh_degree, viewmat[None])[0]
+    return BlendWeights(g, pix, w, colors)
+
+
 def _rasterize_gsplat(
     means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree, features, backgrounds,
     absgrad, antialiased, eps2d, near_plane, far_plane,
