@@ -10,16 +10,25 @@ from torch import Tensor
 def brute_force_nearest(x: Tensor, points: Tensor, max_distance: float, chunk: int | None = None) -> tuple[Tensor, Tensor]:
     """The nearest of `points` [M, 3] to each of `x` [N, 3], as scipy's cKDTree.query(k=1,
     distance_upper_bound=max_distance) answers: (d [N] float64, j [N] int64), d = inf and j = M where none
-    lies within max_distance. Distances of the differences, not of the expanded square (which loses the
-    digits of nearby points), `chunk` rows of x at a time (None: as many as fit in free memory)."""
+    lies within max_distance. `chunk` rows of x at a time (None: as many as fit in free memory).
+
+    The nearest is picked by a matrix product (|x|² + |p|² − 2 x·p, in float64 about the points' mean, so
+    that far from the origin the digits are kept), and its distance is then that of the difference: exact; the
+    choice differs from the tree's only between points equally near to within about 1e-14 of the map's extent
+    squared. (cdist's difference-based kernel, used before, took 22 of the 24 s of the demo pair's semantic
+    route on an H100, in the ICP polish, against 1 s for the whole route on that machine's CPU.)"""
     d_out = torch.full((len(x),), float("inf"), dtype=torch.float64, device=x.device)
     j_out = torch.full((len(x),), len(points), dtype=torch.int64, device=x.device)
     if len(points) == 0:
         return d_out, j_out
+    centre = points.double().mean(0)
+    p, q = points.double() - centre, x.double() - centre
+    p2 = (p * p).sum(1)
     chunk = chunk or _rows_fitting(x.device, len(points))
     for a in range(0, len(x), chunk):
-        d, j = torch.cdist(x[a:a + chunk], points, compute_mode="donot_use_mm_for_euclid_dist").min(1)
-        d_out[a:a + chunk], j_out[a:a + chunk] = d.double(), j
+        qa = q[a:a + chunk]
+        j = torch.addmm(p2[None], qa, p.T, alpha=-2).argmin(1)
+        d_out[a:a + chunk], j_out[a:a + chunk] = (qa - p.index_select(0, j)).norm(dim=1), j
     far = ~(d_out < max_distance)
     d_out[far], j_out[far] = float("inf"), len(points)
     return d_out, j_out

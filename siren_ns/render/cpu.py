@@ -212,7 +212,7 @@ class _Composite(torch.autograd.Function):
         dx, dy = d[:, 0], d[:, 1]
         # One scatter of [P, 6] per-pair gradients (means2d, conics, opacity) instead of three.
         dxs, dys = dx * d_sigma, dy * d_sigma
-        per_pair = torch.empty(len(g), 6, dtype=dxs.dtype)
+        per_pair = torch.empty(len(g), 6, dtype=dxs.dtype, device=dxs.device)
         per_pair[:, 0] = c_o[:, 0] * dxs + c_o[:, 1] * dys
         per_pair[:, 1] = c_o[:, 2] * dys + c_o[:, 1] * dxs
         per_pair[:, 2] = 0.5 * dx * dxs
