@@ -78,7 +78,8 @@ def _voxel_ids(q: Tensor, voxel: float) -> Tensor:
 
 def _coverage(inl: Tensor, vid: Tensor, n_vox: int) -> Tensor:
     """inl: [B, E] bool, vid: [E] voxel ids -> [B] number of distinct voxels holding an inlier."""
-    occ = torch.zeros(inl.shape[0], n_vox, device=inl.device).scatter_reduce_(1, vid.expand(inl.shape[0], -1), inl.float(), "amax")
+    occ = torch.zeros(inl.shape[0], n_vox, device=inl.device)
+    occ.scatter_reduce_(1, vid.expand(inl.shape[0], -1), inl.float(), "amax")
     return occ.sum(1)
 
 

@@ -76,7 +76,8 @@ def _expand_rows(gid: Tensor, y: Tensor, x0: Tensor, ncols: Tensor, width: int) 
     total = int(ncols.sum())
     rid = torch.repeat_interleave(ncols, output_size=total)
     first_pixel_minus_rank = y * width + x0 - (torch.cumsum(ncols, 0) - ncols)
-    return gid.index_select(0, rid), first_pixel_minus_rank.index_select(0, rid) + torch.arange(total, device=gid.device)
+    pix = first_pixel_minus_rank.index_select(0, rid) + torch.arange(total, device=gid.device)
+    return gid.index_select(0, rid), pix
 
 
 def _sort_by_pixel(pix: Tensor, n_pix: int) -> tuple[Tensor, Tensor]:
@@ -280,7 +281,8 @@ def composite(
 
 @torch.no_grad()
 def blend_weights(means2d: Tensor, conics: Tensor, opacities: Tensor, depths: Tensor, radii: Tensor, width: int,
-                  height: int, tile_size: int = TILE_SIZE, pair_budget: int = 1_000_000) -> tuple[Tensor, Tensor, Tensor]:
+                  height: int, tile_size: int = TILE_SIZE,
+                  pair_budget: int = 1_000_000) -> tuple[Tensor, Tensor, Tensor]:
     """The weights with which `composite` blends each Gaussian into each pixel, without compositing anything.
 
     Inputs as `composite`'s. -> (gaussian [P], pixel y * width + x [P], weight w = α T [P]), the pairs with w > 0;
