@@ -29,8 +29,11 @@ class RenderOutput:
     width, height, n_cameras, tile_size, gaussian_ids (None: unpacked)."""
 
 
-def _sh_colors(means: Tensor, sh: Tensor, sh_degree: int, viewmats: Tensor) -> Tensor:
-    """[C, N, 3] view-dependent colours, gsplat's convention (SH + 0.5, clamped at 0)."""
+def _sh_colors(means: Tensor, sh: Tensor, sh_degree: Optional[int], viewmats: Tensor) -> Tensor:
+    """[C, N, 3] view-dependent colours, gsplat's convention (SH + 0.5, clamped at 0); sh itself, [N, 3] plain
+    RGB, when sh_degree is None."""
+    if sh_degree is None:
+        return sh[None].expand(viewmats.shape[0], -1, -1)
     campos = torch.linalg.inv(viewmats)[:, :3, 3]
     dirs = means[None] - campos[:, None]
     shs = sh.expand(viewmats.shape[0], -1, -1, -1)
@@ -104,10 +107,7 @@ def rasterize(
         means, quats, scales, viewmats, Ks, width, height, eps2d, near_plane, far_plane, antialiased
     )
     cam_opacities = opacities.expand(C, -1) * comp if antialiased else opacities.expand(C, -1)
-    if sh_degree is None:
-        colors = sh[None].expand(C, -1, -1)
-    else:
-        colors = _sh_colors(means, sh, sh_degree, viewmats)
+    colors = _sh_colors(means, sh, sh_degree, viewmats)
     absgrad_buf = None
     if absgrad and means2d.requires_grad:
         absgrad_buf = torch.zeros_like(means2d, requires_grad=False)
@@ -186,8 +186,7 @@ def blend_weights(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tenso
     radii, means2d, depths, conics, _ = _project(means, quats, scales, viewmat[None], K[None], width, height, eps2d,
                                                  near_plane, far_plane)
     g, pix, w = cpu.blend_weights(means2d[0], conics[0], opacities, depths[0], radii[0], width, height)
-    colors = sh if sh_degree is None else _sh_colors(means, sh, sh_degree, viewmat[None])[0]
-    return BlendWeights(g, pix, w, colors)
+    return BlendWeights(g, pix, w, _sh_colors(means, sh, sh_degree, viewmat[None])[0])
 
 
 def _rasterize_gsplat(
@@ -201,8 +200,7 @@ def _rasterize_gsplat(
         colors, deg = sh, sh_degree
     else:
         # Colours must be precomputed to ride along with extra channels.
-        rgb = _sh_colors(means, sh, sh_degree, viewmats) if sh_degree is not None else sh[None].expand(len(viewmats), -1, -1)
-        colors = torch.cat((rgb, features.to(means.dtype)[None].expand(len(viewmats), -1, -1)), -1)
+        colors = torch.cat((_sh_colors(means, sh, sh_degree, viewmats), features.to(means.dtype)[None].expand(len(viewmats), -1, -1)), -1)
         deg = None
     bg = None
     if backgrounds is not None:
