@@ -10,6 +10,9 @@ device_env() {
   fi
   export PYTHONPATH=$PWD:/tmp/site TORCH_CUDA_ARCH_LIST=9.0 MAX_JOBS=16 PYTHONUNBUFFERED=1 PYTHONWARNINGS=ignore
   export HF_HUB_OFFLINE=1
+  # gsplat's JIT build inside the repository's ignored .torch_ext/: a second call on the same warm machine
+  # finds it there instead of paying the 2-4 minute build again
+  export TORCH_EXTENSIONS_DIR=$PWD/.torch_ext
   # splatfacto torch.compiles get_viewmat: should inductor fail here, fall back to eager instead of crashing
   export TORCHDYNAMO_SUPPRESS_ERRORS=1
   if ! python3 -c "import fpsample" 2>/dev/null; then

@@ -7,27 +7,32 @@
 # The machine's image lacks open3d and pycolmap: registration takes the semantic route (the geometric one
 # needs open3d's FPFH) and the fine stage its default dense-flow matches. Results: $OUT/log.txt,
 # $OUT/finetune_eval.json, $OUT/pair.json, $OUT/transform.json, $OUT/finetune_renders.png.
+# The work stays in the repository's ignored bench_out/device_fox, so that it may be split over two calls on one
+# warm machine (each under the 600 s limit): STAGE=train (the three runs), then STAGE=fusion (the rest).
 set -o pipefail
 . "$(dirname "$0")/device_env.sh"
 T0=$(date +%s)
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-STEPS=${STEPS:-2000} FT_ITERS=${FT_ITERS:-4000} FT_SAVE=${FT_SAVE:-1000}
+STEPS=${STEPS:-2000} FT_ITERS=${FT_ITERS:-4000} FT_SAVE=${FT_SAVE:-1000} STAGE=${STAGE:-all}
+FOX=$PWD/bench_out/device_fox
 main() {
 device_env || return 1
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python3 -c "import torch, gsplat; from gsplat.cuda._backend import _C; print('gsplat', gsplat.__version__, 'torch', torch.__version__, 'compiled', _C is not None)" 2>&1 | tail -1
 echo "gsplat ready at $(( $(date +%s) - T0 )) s"
-python3 scripts/make_fox_pairs.py --capture .fox --out /tmp/fox --name heldout --holdout-every 10 --reference-run \
-  --gpu --steps "$STEPS" --triangulation-images images_4 --triangulation-max-side 480 --no-plain-ply 2>&1 | grep --line-buffered -v "^I20\|it/s\]"
-cp /tmp/fox/heldout/pair.json "$OUT/" 2>/dev/null
+python3 scripts/make_fox_pairs.py --capture .fox --out "$FOX" --name heldout --holdout-every 10 --reference-run \
+  --reuse --gpu --steps "$STEPS" --triangulation-images images_4 --triangulation-max-side 480 --no-plain-ply 2>&1 |
+  grep --line-buffered -v "^I20\|it/s\]"
+cp "$FOX"/heldout/pair.json "$OUT/" 2>/dev/null
 echo "pair trained at $(( $(date +%s) - T0 )) s"
+[ "$STAGE" = train ] && return 0
 reg="--force"
 python3 -c "import open3d" 2>/dev/null || reg="--force --coarse.route semantic"
-python3 scripts/bench_fox_fusion.py /tmp/fox/heldout --device cuda --iterations "$FT_ITERS" --save-every "$FT_SAVE" \
+python3 scripts/bench_fox_fusion.py "$FOX"/heldout --device cuda --iterations "$FT_ITERS" --save-every "$FT_SAVE" \
   --views 48 --view-size 480 360 --register-args="$reg" 2>&1 | grep --line-buffered -v "^I20"
-cp /tmp/fox/heldout/fusion_eval/finetune_eval.json "$OUT/" 2>/dev/null
-cp /tmp/fox/heldout/fusion_eval/registration/transform.json "$OUT/" 2>/dev/null
-cp /tmp/fox/heldout/fusion_eval/finetune_renders.png "$OUT/" 2>/dev/null
+cp "$FOX"/heldout/fusion_eval/finetune_eval.json "$OUT/" 2>/dev/null
+cp "$FOX"/heldout/fusion_eval/registration/transform.json "$OUT/" 2>/dev/null
+cp "$FOX"/heldout/fusion_eval/finetune_renders.png "$OUT/" 2>/dev/null
 echo "total $(( $(date +%s) - T0 )) s"
 }
 main 2>&1 | tee "$OUT/log.txt"

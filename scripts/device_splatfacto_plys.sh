@@ -28,14 +28,37 @@ write_part(capture, meta, second, T_moved, Path("/tmp/plys/data_source"), ("imag
 json.dump({"T_target_source_data_frames": T_moved.inverse().to_dict(), "first": first, "second": second,
            "trainer": "nerfstudio splatfacto (ns-train defaults), ns-export gaussian-splat"}, open(sys.argv[1], "w"), indent=2)
 PY
+# Offline, stock splatfacto dies downloading torchvision's AlexNet for its LPIPS metric (used only in its
+# evaluation, which this run never does): give it randomly initialised weights under that name, so that its
+# LPIPS figures are meaningless and nothing else changes. ns-export imports open3d, mediapy and xatlas at the top and uses none of them
+# for gaussian-splat: where the image lacks them, the exporter alone sees empty stubs.
+python3 - <<'PY'
+from pathlib import Path
+import torch, torchvision
+path = Path(torch.hub.get_dir()) / "checkpoints" / "alexnet-owt-7be5be79.pth"
+if not path.is_file():
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(torchvision.models.alexnet(weights=None).state_dict(), path)
+    print(f"wrote random AlexNet weights to {path} (LPIPS of these runs is meaningless)")
+PY
+# the exporter's top-level imports the image lacks (open3d, mediapy, xatlas, ...), each stubbed in turn
+export_path=/tmp/exportstub:$PYTHONPATH
+for _ in 1 2 3 4 5 6 7 8; do
+  m=$(PYTHONPATH=$export_path python3 -c "import nerfstudio.scripts.exporter" 2>&1 | sed -n "s/.*No module named '\([^'.]*\).*/\1/p")
+  [ -z "$m" ] && break
+  echo "stubbing $m for ns-export"; mkdir -p /tmp/exportstub/$m &&
+    echo 'def __getattr__(name): return type(name, (), {})' > /tmp/exportstub/$m/__init__.py
+done
 for part in target source; do
   echo "== splatfacto $part at $(( $(date +%s) - T0 )) s"
+  ls /tmp/plys/runs/fox_$part/splatfacto/run/nerfstudio_models/*.ckpt >/dev/null 2>&1 && echo "trained already" ||
   python3 -m nerfstudio.scripts.train splatfacto --data /tmp/plys/data_$part --output-dir /tmp/plys/runs \
     --experiment-name fox_$part --timestamp run --max-num-iterations "$STEPS" --vis tensorboard \
     --pipeline.model.num-downscales 0 \
     nerfstudio-data --downscale-factor 4 2>&1 | grep --line-buffered -i "error\|Traceback\|Exception\|Loading\|Saving\|points" | tail -20
   run=/tmp/plys/runs/fox_$part/splatfacto/run
-  python3 -m nerfstudio.scripts.exporter gaussian-splat --load-config $run/config.yml --output-dir /tmp/plys/export_$part 2>&1 | tail -3
+  # nerfstudio's eval_setup torch.loads its own checkpoint, which torch ≥ 2.6 refuses by default (weights_only)
+  TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1 PYTHONPATH=$export_path python3 -m nerfstudio.scripts.exporter gaussian-splat --load-config $run/config.yml --output-dir /tmp/plys/export_$part 2>&1 | tail -3
   python3 - "$OUT/plys_pair.json" $part $run/dataparser_transforms.json <<'PY'
 import json, sys
 doc = json.load(open(sys.argv[1]))

@@ -142,6 +142,32 @@ def test_dataset_has_views_of_each_submap_with_poses_in_the_fused_frame(fused, f
     torch.testing.assert_close(depth[inside], out.depth[0, ..., 0][inside], rtol=1e-3, atol=1e-3)
 
 
+def test_fused_and_finetuned_runs_are_placed_in_the_reference_submaps_capture(fused, finetuned, tmp_path):
+    """read_map gives a fused or finetuned run the data frame of its reference submap (the capture's world), not
+    the identity of its own rendered dataset, and none when that submap is a plain map."""
+    from siren_ns.geometry.frames import model_from_data
+
+    root, doc, _, _ = fused
+    assert (finetuned.config.parent / "dataparser_transforms.json").is_file()  # nerfstudio's, the identity
+    assert "dataparser_transforms" not in read_map(finetuned.config).extra  # the reference a.ply has no world
+
+    run_dir = tmp_path / "ft"
+    shutil.copytree(finetuned.config.parent, run_dir)
+    fake_ref = tmp_path / "ref_run" / "config.yml"  # a trained run as the reference: only its transform is read
+    fake_ref.parent.mkdir()
+    T_model_data = Sim3(0.29, Sim3.random(torch.Generator().manual_seed(3)).R, torch.tensor([0.5, -1.0, 2.0]))
+    (fake_ref.parent / "dataparser_transforms.json").write_text(json.dumps(
+        {"transform": torch.cat((T_model_data.R, (T_model_data.t / T_model_data.s)[:, None]), 1).tolist(),
+         "scale": T_model_data.s}))
+    rec = json.loads((run_dir / "siren_fused.json").read_text())
+    T_fused_ref = Sim3(1.5, torch.eye(3), torch.tensor([1.0, 0.0, 0.0]))
+    rec["submaps"][0].update(path=str(fake_ref), T_fused_submap=T_fused_ref.to_dict())
+    (run_dir / "siren_fused.json").write_text(json.dumps(rec))
+    got = model_from_data(read_map(run_dir / "config.yml").extra["dataparser_transforms"])
+    x_data = torch.tensor([[0.3, 2.0, -1.0], [4.0, 0.0, 1.0]], dtype=torch.float64)
+    torch.testing.assert_close(got.apply(x_data), T_fused_ref.apply(T_model_data.apply(x_data)))
+
+
 def test_finetuned_run_opens_in_nerfstudio_and_finetunes_again(finetuned, tmp_path):
     """eval_setup is how ns-viewer and ns-export open a run; a finetuned run is itself a fused output."""
     from nerfstudio.utils.eval_utils import eval_setup

@@ -75,6 +75,20 @@ def test_dlt_and_refinement_recover_exact_points_like_a_per_track_svd():
     assert (after ** 2).sum() < (before ** 2).sum()
 
 
+def test_undistortion_inverts_opencvs_distortion_model():
+    """Our fixed-point inversion (OpenCV builds without undistortPointsIter exist) against OpenCV's forward model."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    K = np.array([[500.0, 0, 320], [0, 480.0, 240], [0, 0, 1]])
+    dist = np.array([-0.2, 0.05, 0.001, -0.002, 0.01])
+    x = rng.uniform(-0.6, 0.6, (500, 2))  # normalised coordinates, out to the corners of a wide lens
+    uv, _ = cv2.projectPoints(np.c_[x, np.ones(len(x))], np.zeros(3), np.zeros(3), K, dist)
+    np.testing.assert_allclose(tri.normalised_coordinates(uv.reshape(-1, 2), K, dist), x, atol=1e-9)
+    np.testing.assert_allclose(tri.normalised_coordinates(uv.reshape(-1, 2), K, None),
+                               (uv.reshape(-1, 2) - K[:2, 2]) / [500.0, 480.0])
+
+
 def test_mutual_ratio_matches_equals_brute_force():
     rng = np.random.default_rng(1)
     a = rng.random((300, 128)).astype(np.float32)

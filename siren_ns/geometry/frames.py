@@ -14,6 +14,12 @@ def model_from_data(dataparser_transforms: dict) -> Sim3:
     return Sim3(s, M[:3, :3], s * M[:3, 3])
 
 
+def dataparser_transforms_of(T_model_data: Sim3) -> dict:
+    """The inverse of `model_from_data`: a dataparser_transforms.json-style dict for T_model_data."""
+    T = T_model_data
+    return {"transform": torch.cat((T.R, (T.t / T.s)[:, None]), 1).tolist(), "scale": T.s}
+
+
 def in_model_frames(T_target_source_data: Sim3, source_extra: dict, target_extra: dict) -> Sim3 | None:
     """The inverse of `in_data_frames`: a T_target_source between the runs' data frames, between their model
     frames; None when either map is not a run with a dataparser transform."""

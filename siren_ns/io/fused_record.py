@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
+from siren_ns.geometry.frames import model_from_data
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.io.atomic import write_text_atomic
 from siren_ns.io.errors import MapReadError
@@ -65,6 +66,20 @@ class FusedRecord:
     """Finetuning steps that led from the fused run to this one, oldest first (plain JSON dicts)."""
     path: Optional[Path] = None
     """The file this record was read from (None: built from transform.json, or not read)."""
+
+    def T_fused_data(self) -> Optional[Sim3]:
+        """The fused map's coordinates from the reference submap's data frame (the world of the capture it was
+        trained on, by its run's dataparser_transforms.json); None when that submap is no nerfstudio run.
+        Raises MapReadError when its dataparser_transforms.json is not readable."""
+        ref = self.submaps[self.reference]
+        dp = ref.path.parent / "dataparser_transforms.json"
+        if ref.path.suffix not in (".yml", ".yaml") or not dp.is_file():
+            return None
+        try:
+            T_model_data = model_from_data(json.loads(dp.read_text(encoding="utf-8")))
+        except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError, RuntimeError) as e:
+            raise MapReadError(dp, f"not a readable dataparser transform ({type(e).__name__}: {e})") from None
+        return ref.T_fused_submap @ T_model_data
 
     def to_json(self) -> dict:
         doc = {

@@ -19,7 +19,9 @@ import yaml
 
 from siren_ns.gaussians import GaussianMap, sh_degree_of
 from siren_ns.geometry.sh_rotation import rgb_to_sh
+from siren_ns.geometry.frames import dataparser_transforms_of
 from siren_ns.io.errors import MapReadError
+from siren_ns.io.fused_record import RECORD_NAME, read_fused_record
 from siren_ns.io.ply import drop_or_refuse_invalid
 
 DEFAULT_MODEL_DIR = "nerfstudio_models"
@@ -281,6 +283,13 @@ def read_nerfstudio_run(config_path, drop_invalid: bool = False, step: int | Non
             extra["dataparser_transforms"] = json.loads(transforms.read_text(encoding="utf-8"))
         except (ValueError, UnicodeDecodeError) as e:
             raise MapReadError(transforms, f"not valid JSON ({e})") from None
+    if (config_path.parent / RECORD_NAME).is_file():
+        # A fused (or finetuned) run's own dataparser transform, if any, is the identity of its rendered
+        # dataset; what relates it to a capture is the reference submap's frame, which its record names.
+        T_fused_data = read_fused_record(config_path).T_fused_data()
+        extra.pop("dataparser_transforms", None)
+        if T_fused_data is not None:
+            extra["dataparser_transforms"] = dataparser_transforms_of(T_fused_data)
 
     if t["features_rest"].shape[1] == 0:
         # splatfacto at SH degree 0 keeps colour logits (rgb = sigmoid(features_dc)), not SH.

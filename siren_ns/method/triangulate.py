@@ -135,12 +135,23 @@ def normalised_coordinates(uv: np.ndarray, K: np.ndarray, dist: Optional[np.ndar
         return np.zeros((0, 2))
     if dist is None or not np.any(dist):
         return (uv - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])
-    import cv2
-
-    # OpenCV's model is shift-invariant in the principal point, so the nerfstudio convention carries over.
-    out = cv2.undistortPointsIter(uv.reshape(-1, 1, 2), K.astype(np.float64), np.asarray(dist, np.float64), None,
-                                  None, (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10))
-    return out.reshape(-1, 2).astype(np.float64)
+    # OpenCV's radial-tangential model (k1, k2, p1, p2, k3), inverted by the fixed-point iteration OpenCV uses
+    # (its undistortPointsIter is missing from some builds); it is shift-invariant in the principal point, so
+    # the nerfstudio convention carries over.
+    k1, k2, p1, p2, k3 = (list(np.asarray(dist, np.float64).ravel()) + [0.0] * 5)[:5]
+    xd = (uv - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])
+    x = xd.copy()
+    for _ in range(50):
+        u, v = x[:, 0], x[:, 1]
+        r2 = u * u + v * v
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        du = 2 * p1 * u * v + p2 * (r2 + 2 * u * u)
+        dv = p1 * (r2 + 2 * v * v) + 2 * p2 * u * v
+        x_new = (xd - np.stack((du, dv), -1)) / radial[:, None]
+        if np.abs(x_new - x).max() < 1e-12:
+            return x_new
+        x = x_new
+    return x
 
 
 # --- pairs and matches ------------------------------------------------------------------------
