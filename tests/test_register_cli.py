@@ -65,6 +65,8 @@ def test_two_maps_register_fuse_and_write_everything(maps, tmp_path):
     assert rotation_error_deg(T.R, pair.T_target_source.R) < 1.0
     assert torch.allclose(torch.tensor(saved["T_target_source"]["matrix"], dtype=torch.float64), T.matrix())
     assert saved["pairs"][0]["T_target_source_data_frames"] is None  # .ply maps have no data frame
+    assert saved["inputs"] == [{"path": str(root / "a.ply"), "gaussians": len(pair.target), "lifted": None},
+                               {"path": str(root / "b.ply"), "gaussians": len(pair.source), "lifted": None}]
     fused = read_map(out / "fused.ply")
     dropped = doc["fused"]["duplicates_dropped"]
     assert 0 < dropped < len(pair.source)  # the overlap's duplicates (default dedupe radius)

@@ -364,6 +364,8 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
             "fine": cfg.fine,
             "encoder": maps[0].encoder,
             "reference": str(paths[0]),
+            "inputs": [{"path": str(p), "gaussians": len(m), "lifted": m.extra.get("lifted")}
+                       for p, m in zip(paths, maps)],
             "frames": "T_target_source maps the source map's model coordinates into the target's; "
                       "T_target_source_data_frames does so between the runs' original data frames",
             "pairs": pairs,
