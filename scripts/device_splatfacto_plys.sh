@@ -30,8 +30,7 @@ json.dump({"T_target_source_data_frames": T_moved.inverse().to_dict(), "first": 
 PY
 # Offline, stock splatfacto dies downloading torchvision's AlexNet for its LPIPS metric (used only in its
 # evaluation, which this run never does): give it randomly initialised weights under that name, so that its
-# LPIPS figures are meaningless and nothing else changes. ns-export imports open3d, mediapy and xatlas at the top and uses none of them
-# for gaussian-splat: where the image lacks them, the exporter alone sees empty stubs.
+# LPIPS figures are meaningless and nothing else changes.
 python3 - <<'PY'
 from pathlib import Path
 import torch, torchvision
@@ -41,7 +40,8 @@ if not path.is_file():
     torch.save(torchvision.models.alexnet(weights=None).state_dict(), path)
     print(f"wrote random AlexNet weights to {path} (LPIPS of these runs is meaningless)")
 PY
-# the exporter's top-level imports the image lacks (open3d, mediapy, xatlas, ...), each stubbed in turn
+# ns-export imports open3d, mediapy, xatlas, pymeshlab and trimesh at the top and uses none of them for a
+# gaussian-splat: those the image lacks are stubbed, for the exporter alone
 export_path=/tmp/exportstub:$PYTHONPATH
 for _ in 1 2 3 4 5 6 7 8; do
   m=$(PYTHONPATH=$export_path python3 -c "import nerfstudio.scripts.exporter" 2>&1 | sed -n "s/.*No module named '\([^'.]*\).*/\1/p")
