@@ -13,8 +13,8 @@ from conftest import random_map
 from render_reference import reference_composite
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration import lift as lift_module
-from siren_ns.registration.lift import (LiftConfig, features_from_sums, lift_features, lift_views, pooled_features,
-                                        weighted_feature_sums)
+from siren_ns.registration.lift import (LiftConfig, captured_direction, features_from_sums, lift_features, lift_views,
+                                        pooled_features, weighted_feature_sums)
 from siren_ns.render.cameras import orbit_cameras
 from siren_ns.render.rasterize import _project, _sh_colors
 from siren_ns.render.view_planning import content_length, image_size_for_length, principal_frame
@@ -170,6 +170,31 @@ def test_content_planning_sees_content_at_one_pixel_scale_whatever_the_extent_or
     assert content == pytest.approx([LiftConfig().length_px] * 3, rel=1e-3)
     w, h, f = image_size_for_length(full, content_length(full), 1.5)
     assert w % 32 == 0 and h % 32 == 0 and f > 0
+
+
+def test_views_of_a_map_captured_from_one_side_all_look_that_way():
+    """A wall-like map: with the direction its cameras looked along, every view looks that way (at least as many
+    as the outside views asked for); cameras that look both ways give no direction."""
+    g = torch.Generator().manual_seed(0)
+    n = 3000
+    means = torch.cat((torch.rand(n, 2, generator=g) * 4 - 2, torch.randn(n, 1, generator=g) * 0.02), 1)
+    wall = random_map(n, seed=1)
+    wall = dataclasses.replace(wall, means=means.float())
+    cfg = LiftConfig(outside_views=8, inside_views=2)
+    plain = lift_views(wall, cfg)
+    into_wall = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)  # cameras on +z looking down at the wall
+    assert (plain.c2w[:, :3, 2].double() @ into_wall <= cfg.facing_min_cos).sum() >= 3  # some look from behind
+    facing = lift_views(wall, cfg, facing=into_wall)
+    assert cfg.outside_views <= len(facing.c2w) <= len(plain.c2w)
+    assert (facing.c2w[:, :3, 2].double() @ into_wall > cfg.facing_min_cos).all()
+    assert (facing.c2w[:, :3, 3].double() @ into_wall < 0).all()  # every camera on the captured side
+
+    c2w = torch.eye(4, dtype=torch.float64).repeat(6, 1, 1)
+    c2w[:3, :3, 2] = into_wall
+    c2w[3:, :3, 2] = -into_wall
+    assert captured_direction(c2w) is None  # as many cameras look each way
+    c2w[3:, :3, 2] = into_wall
+    torch.testing.assert_close(captured_direction(c2w), into_wall)
 
 
 def test_rotation_pooling_makes_xfeat_features_turn_with_the_image():

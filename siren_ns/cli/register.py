@@ -29,7 +29,7 @@ from siren_ns.registration.contest import describe
 from siren_ns.geometry.frames import in_data_frames
 from siren_ns.registration.fuse import FuseConfig, best_seen, fuse
 from siren_ns.registration.fine import FineConfig
-from siren_ns.registration.lift import LiftConfig, lift_features
+from siren_ns.registration.lift import LiftConfig, captured_direction, lift_features
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair, unusable_reason
 from siren_ns.registration.report import overlap_pictures, report_markdown
 from siren_ns.render.visibility import depth_buffers
@@ -126,8 +126,10 @@ def _check_output_dir(out: Path, inputs: list[Path]) -> None:
                                 f"--output-dir")
 
 
-def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Console) -> list[GaussianMap]:
-    """Every map with features of one encoder: lift them where missing or of another encoder."""
+def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Console,
+                   paths: Optional[list[Path]] = None) -> list[GaussianMap]:
+    """Every map with features of one encoder: lift them where missing or of another encoder; from the side its
+    training cameras look from, where `paths` bring them (`captured_direction`)."""
     from siren_ns.semantics import EncoderWeightsMissing, available_encoders
 
     have = {(m.encoder, m.features.shape[1]) for m in maps if m.features is not None}
@@ -149,7 +151,9 @@ def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Consol
     # Every map is lifted, those with trained features too: lifted and trained features of one encoder are not
     # alike enough to match (real fox pair: 11 % of pairs agree, refused; both lifted: 25 %, trusted).
     out = []
-    for m in maps:
+    for k, m in enumerate(maps):
+        cams = map_training_cameras(paths[k])[0] if paths else None
+        facing = None if cams is None else captured_direction(cams.c2w)
         why = ("has no features" if m.features is None else f"has '{m.encoder}' features" if m.encoder != enc
                else f"has {m.features.shape[1]}-wide features, unlike another map's" if len(have) > 1
                else "is lifted too, like the other maps")
@@ -157,14 +161,15 @@ def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Consol
         with console.status(f"{Path(m.source).name} {why}: lifting '{enc}' features from rendered views") as st:
             try:
                 m = lift_features(m, lift, lambda i, n: st.update(f"lifting '{enc}' features: view {i}/{n}"),
-                                  device=cfg.device)
+                                  device=cfg.device, facing=facing)
             except EncoderWeightsMissing as e:
                 raise RegisterError(f"{m.source} {why} and encoder '{enc}' cannot run: {e}") from None
             except (KeyError, ValueError) as e:
                 raise RegisterError(f"{m.source}: lifting features failed: {e}") from None
         console.print(f"lifted '{enc}' features onto {Path(m.source).name} (it {why}) in {time.perf_counter() - t:.1f} "
-                      f"s ({m.extra['lifted']['views']} views, {m.extra['lifted']['seen_fraction']:.0%} of Gaussians "
-                      f"seen)")
+                      f"s ({m.extra['lifted']['views']} views"
+                      + (f" on the side its {len(cams.c2w)} training cameras look from" if facing is not None else "")
+                      + f", {m.extra['lifted']['seen_fraction']:.0%} of Gaussians seen)")
         out.append(m)
     return out
 
@@ -280,7 +285,7 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
                           f"{rounding:.3g} ({rounding / extent:.2%} of the map's extent): the map lies far from its "
                           f"origin; moved nearer it, it keeps its detail")
     if cfg.coarse.route != "geometric":
-        maps = _with_features(maps, cfg, console)
+        maps = _with_features(maps, cfg, console, paths)
     coarse = replace(cfg.coarse, method=cfg.method, seed=cfg.seed, device=cfg.device,
                      extract=replace(cfg.coarse.extract, queries=tuple(cfg.queries)))
     relevancy = _relevancy_fn(maps[0].encoder, cfg.queries) if cfg.queries else None

@@ -70,6 +70,11 @@ class LiftConfig:
     the weights (exactly Σ_p w_ip F(p) over the render's pixels); below 1, the RGB is rendered alone and the
     feature pass runs at this fraction of its size, F area-averaged to it (cheaper: the pass costs about in
     proportion to its pixels, and F is at the encoder's coarser resolution anyway)."""
+    facing_min_cos: float = 0.2
+    """Where the map's training cameras are known and look one way on average (a wall, a façade: a scene captured
+    from one side, which from behind is a mess of needles), only views within this cosine of their mean viewing
+    direction are kept: twice the views are planned and the first that pass are used (at most as many as
+    `outside_views` + `inside_views`)."""
     min_weight: float = 1e-3
     """A Gaussian counts as seen when its blending weights over all views sum to at least this (in pixels);
     the others take their nearest seen neighbour's feature."""
@@ -175,8 +180,18 @@ def pooled_features(encoder, rgb: Tensor, image_scales=(1.0,), rotations: int = 
     return torch.nn.functional.normalize(acc, dim=-1)
 
 
-def lift_views(gmap: GaussianMap, cfg: LiftConfig) -> PinholeCameras:
-    """The views lifting renders, in order (interleaved, so that any prefix covers the map evenly)."""
+def captured_direction(c2w: Tensor, min_norm: float = 0.3) -> Optional[Tensor]:
+    """The mean viewing direction of a map's training cameras, or None when they look every way (their unit
+    forward axes average to less than `min_norm`: an object captured all around).
+    c2w: [C, 4, 4] camera-to-world, OpenCV axes -> [3] unit float64, or None"""
+    mean = c2w[:, :3, 2].double().mean(0)
+    return mean / mean.norm() if mean.norm() >= min_norm else None
+
+
+def lift_views(gmap: GaussianMap, cfg: LiftConfig, facing: Optional[Tensor] = None) -> PinholeCameras:
+    """The views lifting renders, in order (interleaved, so that any prefix covers the map evenly).
+    facing: [3] unit, the direction the map was captured looking along (`captured_direction`): only views
+    within `cfg.facing_min_cos` of it are used (out of twice as many planned), or all when fewer than two pass."""
     if cfg.planning == "box":
         width, height, focal = cfg.width, cfg.height, None
     elif cfg.planning == "content":
@@ -184,18 +199,24 @@ def lift_views(gmap: GaussianMap, cfg: LiftConfig) -> PinholeCameras:
                                                      aspect=cfg.height / cfg.width, max_side=cfg.max_side)
     else:
         raise ValueError(f"unknown view planning {cfg.planning!r}: expected 'box' or 'content'")
-    cams = plan_views(gmap, cfg.outside_views, cfg.inside_views, width, height, oriented=cfg.oriented)
+    if facing is None:
+        cams = plan_views(gmap, cfg.outside_views, cfg.inside_views, width, height, oriented=cfg.oriented)
+    else:
+        cams = plan_views(gmap, 2 * cfg.outside_views, 2 * cfg.inside_views, width, height, oriented=cfg.oriented)
+        ok = torch.nonzero(cams.c2w[:, :3, 2].double() @ facing.double().cpu() > cfg.facing_min_cos).squeeze(-1)
+        if len(ok) >= 2:
+            cams = cams[ok[:cfg.outside_views + cfg.inside_views]]
     if focal is not None:
         cams.K[:, 0, 0] = cams.K[:, 1, 1] = focal
     return cams
 
 
 def lift_sums(gmap: GaussianMap, cfg: LiftConfig, progress: Callable[[int, int], None] = lambda i, n: None,
-              device: str = "cpu") -> tuple[Tensor, Tensor, dict]:
+              device: str = "cpu", facing: Optional[Tensor] = None) -> tuple[Tensor, Tensor, dict]:
     """Σ over the views of `lift_views` of `weighted_feature_sums`, within `cfg.time_budget`.
     -> (sums [N, D], weights [N], stats: encoder name, views rendered, image sizes, seconds)"""
     encoder = get_encoder(cfg.encoder)
-    views = lift_views(gmap, cfg)
+    views = lift_views(gmap, cfg, facing)
     work = gmap.detach().to(device)
     means, quats, scales, opac, sh = work.means.float(), work.quats.float(), work.scales.float(), work.opacities.float(), work.sh.float()
     sums = torch.zeros(len(gmap), encoder.dim, device=device)
@@ -253,18 +274,20 @@ def features_from_sums(means: Tensor, sums: Tensor, weights: Tensor, min_weight:
 
 
 def lift_features(gmap: GaussianMap, cfg: LiftConfig, progress: Callable[[int, int], None] = lambda i, n: None,
-                  device: str = "cpu") -> GaussianMap:
+                  device: str = "cpu", facing: Optional[Tensor] = None) -> GaussianMap:
     """The map with per-Gaussian unit features (float16) from `cfg.encoder`, each the blending-weighted average
-    of the 2D features of the pixels it renders into over the planned views; Gaussians no view saw take their
-    nearest seen neighbour's feature. progress(i, n) after each view. Raises ValueError when no Gaussian was seen."""
+    of the 2D features of the pixels it renders into over the planned views (those facing `facing`, see
+    `lift_views`); Gaussians no view saw take their nearest seen neighbour's feature. progress(i, n) after each
+    view. Raises ValueError when no Gaussian was seen."""
     near_origin, _ = gmap.centred()  # features do not depend on the frame; renders far from the origin lose them
-    sums, weights, stats = lift_sums(near_origin, cfg, progress, device)
+    sums, weights, stats = lift_sums(near_origin, cfg, progress, device, facing)
     try:
         feats, seen = features_from_sums(near_origin.means.to(device), sums, weights, cfg.min_weight)
     except ValueError:
         raise ValueError(f"{gmap.source}: no Gaussian was visible in any of the {stats['views']} rendered views") from None
     encoder = stats.pop("encoder")
     lifted = dict(stats, method="blending weights", planning=cfg.planning, image_scales=list(cfg.image_scales),
-                  rotations=cfg.rotations, seen_fraction=float(seen.float().mean()))
+                  rotations=cfg.rotations, seen_fraction=float(seen.float().mean()),
+                  facing=None if facing is None else facing.tolist())
     extra = dict(gmap.extra, lifted=lifted)
     return replace(gmap, features=feats.cpu().half(), encoder=encoder, extra=extra)
