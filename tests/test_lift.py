@@ -174,7 +174,8 @@ def test_content_planning_sees_content_at_one_pixel_scale_whatever_the_extent_or
 
 def test_views_of_a_map_captured_from_one_side_all_look_that_way():
     """A wall-like map: with the direction its cameras looked along, every view looks that way (at least as many
-    as the outside views asked for); cameras that look both ways give no direction."""
+    as the outside views asked for), or the usual plan when none does; cameras that look both ways give no
+    direction."""
     g = torch.Generator().manual_seed(0)
     n = 3000
     means = torch.cat((torch.rand(n, 2, generator=g) * 4 - 2, torch.randn(n, 1, generator=g) * 0.02), 1)
@@ -188,6 +189,10 @@ def test_views_of_a_map_captured_from_one_side_all_look_that_way():
     assert cfg.outside_views <= len(facing.c2w) <= len(plain.c2w)
     assert (facing.c2w[:, :3, 2].double() @ into_wall > cfg.facing_min_cos).all()
     assert (facing.c2w[:, :3, 3].double() @ into_wall < 0).all()  # every camera on the captured side
+
+    sideways = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+    no_view = lift_views(wall, dataclasses.replace(cfg, facing_min_cos=0.999), facing=sideways)
+    torch.testing.assert_close(no_view.c2w, plain.c2w)  # none faces it closely enough: the usual plan
 
     c2w = torch.eye(4, dtype=torch.float64).repeat(6, 1, 1)
     c2w[:3, :3, 2] = into_wall

@@ -191,7 +191,8 @@ def captured_direction(c2w: Tensor, min_norm: float = 0.3) -> Optional[Tensor]:
 def lift_views(gmap: GaussianMap, cfg: LiftConfig, facing: Optional[Tensor] = None) -> PinholeCameras:
     """The views lifting renders, in order (interleaved, so that any prefix covers the map evenly).
     facing: [3] unit, the direction the map was captured looking along (`captured_direction`): only views
-    within `cfg.facing_min_cos` of it are used (out of twice as many planned), or all when fewer than two pass."""
+    within `cfg.facing_min_cos` of it are used (out of twice as many planned); the usual plan when fewer than
+    two pass."""
     if cfg.planning == "box":
         width, height, focal = cfg.width, cfg.height, None
     elif cfg.planning == "content":
@@ -199,13 +200,14 @@ def lift_views(gmap: GaussianMap, cfg: LiftConfig, facing: Optional[Tensor] = No
                                                      aspect=cfg.height / cfg.width, max_side=cfg.max_side)
     else:
         raise ValueError(f"unknown view planning {cfg.planning!r}: expected 'box' or 'content'")
-    if facing is None:
-        cams = plan_views(gmap, cfg.outside_views, cfg.inside_views, width, height, oriented=cfg.oriented)
-    else:
-        cams = plan_views(gmap, 2 * cfg.outside_views, 2 * cfg.inside_views, width, height, oriented=cfg.oriented)
-        ok = torch.nonzero(cams.c2w[:, :3, 2].double() @ facing.double().cpu() > cfg.facing_min_cos).squeeze(-1)
+    cams = None
+    if facing is not None:
+        more = plan_views(gmap, 2 * cfg.outside_views, 2 * cfg.inside_views, width, height, oriented=cfg.oriented)
+        ok = torch.nonzero(more.c2w[:, :3, 2].double() @ facing.double().cpu() > cfg.facing_min_cos).squeeze(-1)
         if len(ok) >= 2:
-            cams = cams[ok[:cfg.outside_views + cfg.inside_views]]
+            cams = more[ok[:cfg.outside_views + cfg.inside_views]]
+    if cams is None:
+        cams = plan_views(gmap, cfg.outside_views, cfg.inside_views, width, height, oriented=cfg.oriented)
     if focal is not None:
         cams.K[:, 0, 0] = cams.K[:, 1, 1] = focal
     return cams
