@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from siren_ns.io.atomic import atomic_path, write_text_atomic
+from siren_ns.method.triangulate import normalised_coordinates
 
 
 @dataclass
@@ -118,14 +119,7 @@ def _rays(cfg: RaycastSceneConfig, K: np.ndarray, c2w: np.ndarray) -> tuple[np.n
     """World rays through every pixel centre of one camera, the lens distortion applied. -> (o [3], d [H*W, 3])."""
     u, v = np.meshgrid(np.arange(cfg.width) + 0.5, np.arange(cfg.height) + 0.5)
     uv = np.stack([u.ravel(), v.ravel()], -1)
-    if any(cfg.distortion):
-        import cv2
-
-        dist = np.array([*cfg.distortion, 0.0])
-        xy = cv2.undistortPointsIter(uv.reshape(-1, 1, 2), K, dist, None, None,
-                                     (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)).reshape(-1, 2)
-    else:
-        xy = (uv - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])
+    xy = normalised_coordinates(uv, K, np.array([*cfg.distortion, 0.0]))
     d = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ c2w[:3, :3].T
     return c2w[:3, 3], d / np.linalg.norm(d, axis=-1, keepdims=True)
 

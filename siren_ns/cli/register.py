@@ -127,9 +127,10 @@ def _check_output_dir(out: Path, inputs: list[Path]) -> None:
 
 
 def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Console,
-                   paths: Optional[list[Path]] = None) -> list[GaussianMap]:
+                   cameras: Optional[list] = None) -> list[GaussianMap]:
     """Every map with features of one encoder: lift them where missing or of another encoder; from the side its
-    training cameras look from, where `paths` bring them (`captured_direction`)."""
+    training cameras look from, where `cameras` (`map_training_cameras` of each map) has them
+    (`captured_direction`)."""
     from siren_ns.semantics import EncoderWeightsMissing, available_encoders
 
     have = {(m.encoder, m.features.shape[1]) for m in maps if m.features is not None}
@@ -152,7 +153,7 @@ def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Consol
     # alike enough to match (real fox pair: 11 % of pairs agree, refused; both lifted: 25 %, trusted).
     out = []
     for k, m in enumerate(maps):
-        cams = map_training_cameras(paths[k])[0] if paths else None
+        cams = cameras[k][0] if cameras else None
         facing = None if cams is None else captured_direction(cams.c2w)
         why = ("has no features" if m.features is None else f"has '{m.encoder}' features" if m.encoder != enc
                else f"has {m.features.shape[1]}-wide features, unlike another map's" if len(have) > 1
@@ -223,15 +224,16 @@ def _relevancy_fn(encoder_name: str, queries: tuple[str, ...]):
     return lambda feats, qs: torch.stack([text_relevancy(enc, feats, q) for q in qs]).amax(0)
 
 
-def _best_seen(paths: list[Path], maps: list, results: list, cfg: RegisterConfig, console: Console):
+def _best_seen(paths: list[Path], maps: list, results: list, cfg: RegisterConfig, console: Console,
+               training: list):
     """The fusion's coverage rule (FuseConfig.coverage): each map without the Gaussians whose place another
-    map's training cameras saw in more views. -> (maps, what was done, for transform.json)"""
+    map's training cameras (`training`: `map_training_cameras` of each map) saw in more views.
+    -> (maps, what was done, for transform.json)"""
     if not cfg.fusion.coverage:
         return maps, {"applied": False, "why": "--fusion.no-coverage"}
     buffers, cameras = [], {}
     with console.status("rendering each map's depth at its training cameras (fusion's coverage rule)"):
-        for path, gmap in zip(paths, maps):
-            cams, why = map_training_cameras(path)
+        for path, gmap, (cams, why) in zip(paths, maps, training):
             cameras[str(path)] = len(cams.c2w) if cams is not None else why
             buffers.append(None if cams is None else depth_buffers(
                 gmap, cams.c2w, cams.K, cams.size, cfg.fusion.coverage_resolution, device=cfg.device))
@@ -284,8 +286,9 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
             console.print(f"[yellow]{p}: its double-precision positions, read as float32, moved by up to "
                           f"{rounding:.3g} ({rounding / extent:.2%} of the map's extent): the map lies far from its "
                           f"origin; moved nearer it, it keeps its detail")
+    training = [map_training_cameras(p) for p in paths]
     if cfg.coarse.route != "geometric":
-        maps = _with_features(maps, cfg, console, paths)
+        maps = _with_features(maps, cfg, console, training)
     coarse = replace(cfg.coarse, method=cfg.method, seed=cfg.seed, device=cfg.device,
                      extract=replace(cfg.coarse.extract, queries=tuple(cfg.queries)))
     relevancy = _relevancy_fn(maps[0].encoder, cfg.queries) if cfg.queries else None
@@ -320,7 +323,7 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
                                 f"(--force writes it anyway)")
         results.append(res)
 
-    kept, coverage = _best_seen(paths, maps, results, cfg, console)
+    kept, coverage = _best_seen(paths, maps, results, cfg, console, training)
     fused, duplicates = kept[0], 0
     for source, res in zip(kept[1:], results):
         fused, dropped = fuse(fused, source, res.T_target_source, cfg.fusion, cfg.device)
