@@ -166,6 +166,10 @@ def test_fused_and_finetuned_runs_are_placed_in_the_reference_submaps_capture(fu
     got = model_from_data(read_map(run_dir / "config.yml").extra["dataparser_transforms"])
     x_data = torch.tensor([[0.3, 2.0, -1.0], [4.0, 0.0, 1.0]], dtype=torch.float64)
     torch.testing.assert_close(got.apply(x_data), T_fused_ref.apply(T_model_data.apply(x_data)))
+    rec["submaps"][0]["path"] = str(fake_ref.parent)  # the reference given by its run folder
+    (run_dir / "siren_fused.json").write_text(json.dumps(rec))
+    got = model_from_data(read_map(run_dir / "config.yml").extra["dataparser_transforms"])
+    torch.testing.assert_close(got.apply(x_data), T_fused_ref.apply(T_model_data.apply(x_data)))
 
 
 def test_finetuned_run_opens_in_nerfstudio_and_finetunes_again(finetuned, tmp_path):

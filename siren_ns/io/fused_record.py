@@ -72,8 +72,9 @@ class FusedRecord:
         trained on, by its run's dataparser_transforms.json); None when that submap is no nerfstudio run.
         Raises MapReadError when its dataparser_transforms.json is not readable."""
         ref = self.submaps[self.reference]
-        dp = ref.path.parent / "dataparser_transforms.json"
-        if ref.path.suffix not in (".yml", ".yaml") or not dp.is_file():
+        config = ref.path / "config.yml" if ref.path.is_dir() else ref.path  # a run may be given by its folder
+        dp = config.parent / "dataparser_transforms.json"
+        if config.suffix not in (".yml", ".yaml") or not dp.is_file():
             return None
         try:
             T_model_data = model_from_data(json.loads(dp.read_text(encoding="utf-8")))
