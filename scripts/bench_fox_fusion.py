@@ -42,7 +42,10 @@ class BenchFoxFusion:
     device: str = "cpu"
     """Registration, finetuning and rendering device."""
     views: int = 24
-    """Finetuning views per submap (half orbit, half random)."""
+    """Finetuning views per submap (at and near its training cameras; with --no-at-training-cameras, half orbit,
+    half random)."""
+    at_training_cameras: bool = True
+    """Finetuning views at and near each submap's training cameras (`ViewPlanConfig.at_training_cameras`)."""
     view_size: tuple[int, int] = (320, 240)
     """Finetuning views' width and height."""
     prune: bool = False
@@ -165,7 +168,8 @@ def main(args: BenchFoxFusion) -> None:
                                  densify=args.densify,
                                  device=args.device,
                                  views=ViewPlanConfig(orbit=half, random=args.views - half,
-                                                      width=args.view_size[0], height=args.view_size[1])))
+                                                      width=args.view_size[0], height=args.view_size[1],
+                                                      at_training_cameras=args.at_training_cameras)))
     results["finetune_seconds"] = {**ft.seconds, "wall": time.perf_counter() - t0}
     ckpts = run_checkpoints(ft.config, read_run_config(ft.config))
     train_s, end = ft.seconds["train"], ckpts[-1][1].stat().st_mtime

@@ -7,6 +7,11 @@ degrees up to 180°, shifted by fractions of the target's extent, scaled, and th
 
     .venv/bin/python scripts/calibrate_trust.py --suites easy hard --seeds 3 --json bench_out/trust.json
     .venv/bin/python scripts/calibrate_trust.py --fox-pairs bench_out/fox_pairs/split/pair.json --lifted
+    .venv/bin/python scripts/calibrate_trust.py --render-pairs SOURCE TARGET GT.json [SOURCE TARGET GT.json ...]
+
+--render-pairs: the fine stage's evidence, the render agreement (`fine.render_agreement`), at the truth and the
+wrong transforms, with the poses planned around the overlap and at the maps' training cameras (where they
+have any): SOURCE and TARGET are maps as `ns-siren-register` reads them, GT.json its --gt-transform.
 
 A wrong transform is one with RE ≥ 1° or TE ≥ 1 % (the benchmarks' failure); the output says, per signal,
 the range over correct and over wrong transforms, so the thresholds' margins can be read off.
@@ -146,6 +151,64 @@ def load_fox_pair(path: Path) -> tuple[GaussianMap, GaussianMap, Sim3, str]:
     return src, tgt, M_tgt @ pair.T_target_source @ M_src.inverse(), f"fox-{pair.root.name}"
 
 
+# The fine stage sees only near-right transforms (the coarse stage's): far wrong ones render nothing alike.
+RENDER_CASES = ("true", "rot1", "rot2", "rot5", "rot10", "shift0.01", "shift0.02", "shift0.05")
+
+
+def render_signals(name: str, source_path: Path, target_path: Path, gt_path: Path, seed: int = 0,
+                   kinds: tuple[str, ...] = ("plan", "cameras")) -> list[dict]:
+    """`fine.render_agreement` of the truth and of wrong transforms (`perturbations`), for each kind of view."""
+    from siren_ns.cli.register import _read_ground_truth
+    from siren_ns.geometry.frames import in_model_frames
+    from siren_ns.io import read_map
+    from siren_ns.io.training_cameras import map_training_cameras
+    from siren_ns.registration.fine import FineConfig, refine
+
+    source, target = read_map(source_path), read_map(target_path)
+    frame, T_true = _read_ground_truth(gt_path)
+    if frame == "data":
+        T_true = in_model_frames(T_true, source.extra, target.extra)
+    training = (map_training_cameras(source_path)[0], map_training_cameras(target_path)[0])
+    ext_t = target.robust_extent()
+    moved = T_true.apply(source.means.double())
+    lo, hi = target.robust_box()
+    inside = ((moved >= lo.double()) & (moved <= hi.double())).all(-1)
+    centre = moved[inside].mean(0) if inside.sum() > 10 else moved.mean(0)
+    rows = []
+    for label, T in perturbations(T_true, centre, ext_t, torch.Generator().manual_seed(seed)):
+        if label not in RENDER_CASES:
+            continue
+        re = metrics.rotation_error_deg(T.R, T_true.R)
+        te = metrics.translation_error_pct(T, T_true, source.means, ext_t)
+        row = {"pair": name, "case": label, "RE": re, "TE": te, "correct": re < 1 and te < 1}
+        for views in kinds:
+            if views == "cameras" and training == (None, None):
+                continue
+            fr = refine(source, target, T, FineConfig(rounds=0, views_from=views), training=training)
+            row[f"render_agreement_{views}"] = fr.render_agreement
+            row[f"kept_{views}"] = fr.views.get("kept", 0)
+        rows.append(row)
+        print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
+    return rows
+
+
+def summarise_render(rows: list[dict]) -> str:
+    lines = ["| views | correct: min / median / max | wrong: min / median / max | wrong, RE < 3° and TE < 3 % |",
+             "|---|---|---|---|"]
+
+    def rng(xs):
+        x = torch.tensor([v for v in xs if math.isfinite(v)], dtype=torch.float64)
+        return f"{x.min():.3f} / {x.median():.3f} / {x.max():.3f} ({len(x)})" if len(x) else "—"
+
+    for views in ("plan", "cameras"):
+        key = f"render_agreement_{views}"
+        rr = [r for r in rows if key in r]
+        lines.append(f"| {views} | {rng([r[key] for r in rr if r['correct']])} | "
+                     f"{rng([r[key] for r in rr if not r['correct']])} | "
+                     f"{rng([r[key] for r in rr if not r['correct'] and r['RE'] < 3 and r['TE'] < 3])} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suites", nargs="*", default=[], choices=sorted(SUITES))
@@ -155,6 +218,10 @@ def main() -> None:
     ap.add_argument("--fox-pairs", nargs="*", type=Path, default=[],
                     help="pair.json files of scripts/make_fox_pairs.py (runs + ground truth)")
     ap.add_argument("--lifted", action="store_true", help="also lift xfeat features onto both fox maps (plain maps)")
+    ap.add_argument("--render-pairs", nargs="*", type=Path, default=[],
+                    help="SOURCE TARGET GT triples: the fine stage's render agreement at right and wrong transforms")
+    ap.add_argument("--render-views", nargs="*", default=["plan", "cameras"], choices=["plan", "cameras"],
+                    help="--render-pairs: the fine stage's poses to compare (FineConfig.views_from)")
     ap.add_argument("--routes", nargs="*", default=["semantic", "geometric"])
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
@@ -178,10 +245,19 @@ def main() -> None:
 
             lifted = [lift_features(m.without_features(), LiftConfig()) for m in (source, target)]
             rows += evaluate(f"{name}-lifted", *lifted, T_true, cfg, ["semantic"], 0)
-    print(summarise(rows))
+    if len(args.render_pairs) % 3:
+        ap.error("--render-pairs takes SOURCE TARGET GT triples")
+    render_rows = []
+    for k in range(0, len(args.render_pairs), 3):
+        src, tgt, gt = args.render_pairs[k : k + 3]
+        render_rows += render_signals(f"{src.parent.name}/{src.name}", src, tgt, gt, kinds=tuple(args.render_views))
+    summary = summarise(rows) if rows else ""
+    if render_rows:
+        summary += ("\n\n" if summary else "") + summarise_render(render_rows)
+    print(summary)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"rows": rows, "summary": summarise(rows)}, indent=1, default=str))
+        args.json.write_text(json.dumps({"rows": rows + render_rows, "summary": summary}, indent=1, default=str))
 
 
 if __name__ == "__main__":

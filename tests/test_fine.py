@@ -180,3 +180,52 @@ def test_register_pair_with_the_fine_stage_rechecks_trust_on_the_result():
     re, te, _ = _errors(res.T_target_source, pair.T_target_source, pair.source, pair.target)
     assert re < 0.5 and te < 0.5
     assert res.seconds["fine"] > 0
+
+
+def test_seen_fraction_matches_a_per_point_projection():
+    g = torch.Generator().manual_seed(0)
+    pts = torch.randn(200, 3, generator=g, dtype=torch.float64) * 2
+    eye = torch.tensor([[0.0, 0, 6], [6, 0, 0], [0, 0, -6]], dtype=torch.float64)
+    c2w = look_at(eye, torch.zeros_like(eye), torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
+    c2w[2] = look_at(eye[2:], 2 * eye[2:], torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))[0]  # looks away
+    K = intrinsics(50.0, 64, 48, dtype=torch.float64).expand(3, 3, 3)
+    size = torch.tensor([[64, 48]] * 3, dtype=torch.float64)
+    got = F.seen_fraction(pts, c2w, K, size)
+    for c in range(3):
+        seen = 0
+        for p in pts:
+            x = torch.linalg.inv(c2w[c]) @ torch.cat((p, torch.ones(1, dtype=torch.float64)))
+            u, v = float(K[c, 0, 0] * x[0] / x[2] + K[c, 0, 2]), float(K[c, 1, 1] * x[1] / x[2] + K[c, 1, 2])
+            seen += bool(x[2] > 0 and 0 <= u < 64 and 0 <= v < 48)
+        assert float(got[c]) == pytest.approx(seen / len(pts))
+    assert float(got[2]) == 0.0 and float(got[0]) > 0.5
+
+
+def test_fine_stage_renders_at_the_training_cameras_that_see_the_overlap(self_pair):
+    """Both maps' training cameras (the source's in its own frame): the poses are those of them that see the
+    overlap, the source's moved by the estimate; the stage still brings a perturbed transform back."""
+    from siren_ns.io.training_cameras import TrainingCameras
+
+    source, target, T_true = self_pair
+    lo, hi = target.robust_box()
+    centre, radius = ((lo + hi) / 2).double(), float((hi - lo).norm())
+    az = torch.linspace(0, math.pi, 7, dtype=torch.float64)  # one side only
+    eye = centre + radius * torch.stack((torch.cos(az), torch.sin(az), torch.full_like(az, 0.5)), -1)
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    c2w = torch.cat((look_at(eye, centre.expand_as(eye), up), look_at(eye[:2], 2 * eye[:2] - centre, up)))  # 2 away
+    K = intrinsics(60.0, 200, 150, dtype=torch.float64).expand(len(c2w), 3, 3).clone()
+    size = torch.tensor([[200, 150]] * len(c2w), dtype=torch.float64)
+    tgt_cams = TrainingCameras(c2w[:5], K[:5], size[:5])
+    src_cams = TrainingCameras(c2w[5:], K[5:], size[5:]).moved(T_true.inverse())  # the source's own frame
+    start = _perturbed(source, target, T_true, 2.0, 0.01)
+    cfg = F.FineConfig(views=6, width=160, height=120, rounds=3)
+    res = F.refine(source, target, start, cfg, training=(src_cams, tgt_cams))
+    assert res.views["from"] == "training cameras"
+    assert res.views["training_cameras"] == 9 and res.views["seeing_overlap"] == 7 and res.views["planned"] == 6
+    re, te, se = _errors(res.T_target_source, T_true, source, target)
+    assert res.refined and res.confirmed and re < 0.1 and te < 0.1, (re, te, se, res.reason)
+    few = F.refine(source, target, start, dataclasses.replace(cfg, rounds=0), training=(None, TrainingCameras(
+        c2w[7:], K[7:], size[7:])))
+    assert few.views["from"] == "planned"  # the two cameras that look away see none of it
+    refused = F.refine(source, target, start, dataclasses.replace(cfg, rounds=0, views_from="cameras"))
+    assert not refused.refined and "training cameras see the overlap" in refused.reason

@@ -4,6 +4,7 @@ the fused frame, training continued through nerfstudio's Trainer, and refusals b
 import dataclasses
 import hashlib
 import json
+import math
 import shutil
 import subprocess
 import sys
@@ -285,3 +286,36 @@ def test_finetuning_leaves_splatfactos_refinement_off_unless_asked(tmp_path):
     assert (on.stop_split_at, on.reset_alpha_every) == (base.pipeline.model.stop_split_at,
                                                         base.pipeline.model.reset_alpha_every)
     assert on.stop_screen_size_at == 0 < base.pipeline.model.stop_screen_size_at  # not a new map's first steps
+
+
+def test_submaps_with_training_cameras_are_rendered_at_and_near_them():
+    """Each training camera once, then copies moved within the jitter bounds; planned views without cameras or
+    with at_training_cameras off."""
+    from siren_ns.io.training_cameras import TrainingCameras
+    from siren_ns.render.cameras import look_at
+
+    gmap = make_registration_pair(SUITES["easy"](0)).target
+    eye = torch.tensor([[3.0, 0, 1], [0, 3, 1], [-3, 0, 1], [0, -3, 1]], dtype=torch.float64)
+    c2w = look_at(eye, torch.zeros_like(eye), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    K = torch.tensor([[300.0, 0, 120], [0, 300, 160], [0, 0, 1]], dtype=torch.float64).expand(4, 3, 3)
+    training = TrainingCameras(c2w, K.clone(), torch.tensor([[240, 320]] * 4, dtype=torch.float64))
+    cfg = ViewPlanConfig(orbit=5, random=5, width=96, height=72, jitter_deg=4.0, jitter_distance=0.02)
+    cams = plan_submap_views(gmap, cfg, seed=0, training=training)
+    assert len(cams) == 10 and cams.width < cams.height  # portrait, like the photos
+    assert cams.width * cams.height == pytest.approx(96 * 72, rel=0.03)
+    got = cams.c2w.double()
+    first = {tuple(p.tolist()) for p in got[:4, :3, 3].round(decimals=5)}
+    assert first == {tuple(p.tolist()) for p in eye.round(decimals=5)}
+    from siren_ns.render.view_planning import principal_frame
+
+    _, _, plo, phi = principal_frame(gmap.means)
+    diag = float((phi - plo).norm())
+    for j in range(4, 10):
+        d = (got[j, :3, 3] - eye).norm(dim=-1)
+        k = int(d.argmin())  # the camera it was copied from: the nearest (copies move by at most 2 % of the box)
+        assert float(d[k]) <= 0.02 * diag + 1e-5
+        cos = ((torch.trace(got[j, :3, :3] @ c2w[k, :3, :3].T) - 1) / 2).clamp(-1, 1)
+        assert math.degrees(math.acos(float(cos))) <= 4.0 + 1e-3
+        assert float(d[k]) > 0  # the copy did move
+    planned = plan_submap_views(gmap, dataclasses.replace(cfg, at_training_cameras=False), seed=0, training=training)
+    torch.testing.assert_close(planned.c2w, plan_submap_views(gmap, cfg, seed=0).c2w)

@@ -15,9 +15,10 @@ from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration import lift as lift_module
 from siren_ns.registration.lift import (LiftConfig, captured_direction, features_from_sums, lift_features, lift_views,
                                         pooled_features, weighted_feature_sums)
-from siren_ns.render.cameras import orbit_cameras
+from siren_ns.io.training_cameras import TrainingCameras
+from siren_ns.render.cameras import look_at, orbit_cameras
 from siren_ns.render.rasterize import _project, _sh_colors
-from siren_ns.render.view_planning import content_length, image_size_for_length, principal_frame
+from siren_ns.render.view_planning import content_length, image_size_for_length, principal_frame, spread_cameras
 from siren_ns.semantics import upsample
 
 
@@ -98,7 +99,7 @@ def test_lift_features_is_the_weighted_average_over_views(monkeypatch, weights_r
 
     sums = torch.zeros(len(gmap), 4, dtype=torch.float64)
     weights = torch.zeros(len(gmap), dtype=torch.float64)
-    cams = lift_views(gmap, cfg)
+    cams, _ = lift_views(gmap, cfg)
     W, H = cams.width, cams.height
     for i in range(len(cams)):
         vm, K = cams.viewmats[i], cams.K[i]
@@ -159,7 +160,7 @@ def test_content_planning_sees_content_at_one_pixel_scale_whatever_the_extent_or
 
     def px_per_length(gmap, planning):
         cfg = LiftConfig(planning=planning, outside_views=1, inside_views=0, max_side=4096)
-        cam = lift_views(gmap, cfg)[0]
+        cam = lift_views(gmap, cfg)[0][0]
         _, _, blo, bhi = principal_frame(gmap.means)
         depth = 0.7 * (bhi - blo).norm().item()
         return float(cam.K[0, 0, 0]) * content_length(gmap) / depth
@@ -172,8 +173,52 @@ def test_content_planning_sees_content_at_one_pixel_scale_whatever_the_extent_or
     assert w % 32 == 0 and h % 32 == 0 and f > 0
 
 
-def test_views_of_a_map_captured_from_one_side_all_look_that_way():
-    """A wall-like map: with the direction its cameras looked along, every view looks that way (at least as many
+def _cameras(c2w: torch.Tensor, width: int = 480, height: int = 270) -> TrainingCameras:
+    K = torch.tensor([[400.0, 0, width / 2], [0, 400.0, height / 2], [0, 0, 1]], dtype=torch.float64)
+    return TrainingCameras(c2w.double(), K.expand(len(c2w), 3, 3).clone(),
+                           torch.tensor([[width, height]] * len(c2w), dtype=torch.float64))
+
+
+def test_a_map_with_training_cameras_is_lifted_from_spread_training_poses():
+    """"auto" views of a map that brings cameras are a spread subset of them at the lifting budget of pixels, each
+    with its own field of view; with fewer than 4 cameras, or "plan", the planned views."""
+    wall = random_map(500, seed=1)
+    centres = torch.stack(torch.meshgrid(torch.linspace(-1, 1, 6, dtype=torch.float64),
+                                         torch.linspace(-1, 1, 5, dtype=torch.float64), indexing="ij"), -1).reshape(-1, 2)
+    eye = torch.cat((centres, torch.full((30, 1), 3.0, dtype=torch.float64)), -1)
+    c2w = look_at(eye, eye * torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64),
+                  torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
+    training = _cameras(c2w)
+    cfg = LiftConfig(outside_views=8, inside_views=2)
+    cams, how = lift_views(wall, cfg, training)
+    assert how == "training cameras" and len(cams) == 10
+    assert cams.width * cams.height == pytest.approx(cfg.width * cfg.height, rel=0.02)
+    assert cams.width / cams.height == pytest.approx(480 / 270, rel=0.02)
+    assert cams.K[:, 0, 0] / cams.width == pytest.approx(400 / 480, rel=1e-4)  # the field of view kept
+    picked = {tuple(c.tolist()) for c in cams.c2w[:, :3, 3].double().round(decimals=4)}
+    assert picked <= {tuple(c.tolist()) for c in eye.round(decimals=4)} and len(picked) == 10
+    # spread: the picked centres reach across the grid, both ends of both axes
+    xy = cams.c2w[:, :2, 3]
+    assert float(xy[:, 0].max() - xy[:, 0].min()) > 1.5 and float(xy[:, 1].max() - xy[:, 1].min()) > 1.5
+    planned, how = lift_views(wall, cfg, _cameras(c2w[:3]))
+    assert how.startswith("planned")
+    assert lift_views(wall, dataclasses.replace(cfg, views_from="plan"), training)[1].startswith("planned")
+    with pytest.raises(ValueError, match="has none"):
+        lift_views(wall, dataclasses.replace(cfg, views_from="cameras"))
+
+
+def test_spread_cameras_orders_any_prefix_evenly():
+    """Farthest-point order: a prefix never repeats a camera, and the second pick is the farthest from the first."""
+    eye = torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [5.0, 0, 0], [2.5, 0, 0]], dtype=torch.float64)
+    c2w = torch.eye(4, dtype=torch.float64).repeat(4, 1, 1)
+    c2w[:, :3, 3] = eye
+    order = spread_cameras(c2w, 4).tolist()
+    assert sorted(order) == [0, 1, 2, 3] and order[0] == 3  # nearest the mean centre (1.9) first
+    assert order[1] in (0, 2) and spread_cameras(c2w, 2).tolist() == order[:2]
+
+
+def test_planned_views_of_a_map_captured_from_one_side_all_look_that_way():
+    """"plan" views of a wall-like map whose cameras looked one way: every view looks that way (at least as many
     as the outside views asked for), or the usual plan when none does; cameras that look both ways give no
     direction."""
     g = torch.Generator().manual_seed(0)
@@ -181,17 +226,23 @@ def test_views_of_a_map_captured_from_one_side_all_look_that_way():
     means = torch.cat((torch.rand(n, 2, generator=g) * 4 - 2, torch.randn(n, 1, generator=g) * 0.02), 1)
     wall = random_map(n, seed=1)
     wall = dataclasses.replace(wall, means=means.float())
-    cfg = LiftConfig(outside_views=8, inside_views=2)
-    plain = lift_views(wall, cfg)
+    cfg = LiftConfig(outside_views=8, inside_views=2, views_from="plan")
+    plain, how = lift_views(wall, cfg)
+    assert how == "planned"
     into_wall = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)  # cameras on +z looking down at the wall
     assert (plain.c2w[:, :3, 2].double() @ into_wall <= cfg.facing_min_cos).sum() >= 3  # some look from behind
-    facing = lift_views(wall, cfg, facing=into_wall)
+    down = torch.eye(4, dtype=torch.float64).repeat(6, 1, 1)
+    down[:, :3, :3] = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
+    facing, how = lift_views(wall, cfg, _cameras(down))
+    assert how == "planned on the captured side"
     assert cfg.outside_views <= len(facing.c2w) <= len(plain.c2w)
     assert (facing.c2w[:, :3, 2].double() @ into_wall > cfg.facing_min_cos).all()
     assert (facing.c2w[:, :3, 3].double() @ into_wall < 0).all()  # every camera on the captured side
 
-    sideways = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
-    no_view = lift_views(wall, dataclasses.replace(cfg, facing_min_cos=0.999), facing=sideways)
+    sideways = torch.eye(4, dtype=torch.float64).repeat(6, 1, 1)
+    sideways[:, :3, :3] = torch.tensor([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]], dtype=torch.float64)  # looking along +x
+    no_view, how = lift_views(wall, dataclasses.replace(cfg, facing_min_cos=0.999), _cameras(sideways))
+    assert how == "planned"
     torch.testing.assert_close(no_view.c2w, plain.c2w)  # none faces it closely enough: the usual plan
 
     c2w = torch.eye(4, dtype=torch.float64).repeat(6, 1, 1)

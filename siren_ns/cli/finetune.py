@@ -66,7 +66,8 @@ class FinetuneConfig:
     """Submaps that give views, by index: 0 is the reference, then the others in registration order.
     Default: all."""
     views: ViewPlanConfig = field(default_factory=ViewPlanConfig)
-    """Views rendered from each submap (orbits, inside and random views; resolution; field of view)."""
+    """Views rendered from each submap (at its training cameras, or orbits, inside and random views; resolution;
+    field of view)."""
     mask_min_alpha: float = 0.5
     """A pixel supervises the fused map only where its submap's accumulated opacity reaches this."""
     coverage_masks: bool = True
@@ -184,16 +185,23 @@ def _read_submaps(config: Path, record: FusedRecord, chosen: list[int], console:
     return maps
 
 
-def _coverage(k: int, path: Path, gmap, device, console: Console) -> Optional[DepthBuffers]:
-    """Submap k's depth at its training cameras, or None (a map file without cameras.json, or a run whose dataset is
-    not found: alpha masks only)."""
+def _training_cameras(k: int, path: Path, cfg: FinetuneConfig, console: Console):
+    """Submap k's training cameras (`map_training_cameras`), or None, saying what they are used for."""
     cams, why = map_training_cameras(path)
     if cams is None:
         console.print(f"{'[yellow]' if 'unreadable' in why else ''}submap {k}: no training cameras ({path}: {why}): "
-                      "its views are masked by its opacity alone")
+                      "its views are planned around it" + (" and masked by its opacity alone" if cfg.coverage_masks
+                                                           else ""))
         return None
-    console.print(f"submap {k}: views masked to what its {len(cams.c2w)} training cameras saw best")
-    return depth_buffers(gmap, cams.c2w, cams.K, cams.size, device=device)
+    uses = (["views at and near them"] if cfg.views.at_training_cameras else []) + (
+        ["masks of what they saw best"] if cfg.coverage_masks else [])
+    console.print(f"submap {k}: {len(cams.c2w)} training cameras" + (f" ({' and '.join(uses)})" if uses else ""))
+    return cams
+
+
+def _coverage(gmap, cams, device) -> Optional[DepthBuffers]:
+    """A submap's depth at its training cameras, or None without cameras (alpha masks only)."""
+    return None if cams is None else depth_buffers(gmap, cams.c2w, cams.K, cams.size, device=device)
 
 
 def _new_run_dir(output_dir: Path, experiment: str) -> tuple[Path, str]:
@@ -232,10 +240,10 @@ def run(cfg: FinetuneConfig, console: Optional[Console] = None) -> FinetuneResul
     except ValueError as e:
         raise FinetuneError(f"{config}: {e}") from None
     maps = _read_submaps(config, record, chosen, console)
+    training = {k: _training_cameras(k, record.submaps[k].path, cfg, console) for k in chosen}
     submaps = [SubmapViews(k, maps[k], record.submaps[k].T_fused_submap,
-                           plan_submap_views(maps[k], cfg.views, cfg.seed + k),
-                           _coverage(k, record.submaps[k].path, maps[k], device, console) if cfg.coverage_masks
-                           else None)
+                           plan_submap_views(maps[k], cfg.views, cfg.seed + k, training[k]),
+                           _coverage(maps[k], training[k], device) if cfg.coverage_masks else None)
                for k in chosen]
 
     output_dir = (cfg.output_dir or config.resolve().parent.parent.parent.parent).resolve()

@@ -29,7 +29,7 @@ from siren_ns.registration.contest import describe
 from siren_ns.geometry.frames import in_data_frames
 from siren_ns.registration.fuse import FuseConfig, best_seen, fuse
 from siren_ns.registration.fine import FineConfig
-from siren_ns.registration.lift import LiftConfig, captured_direction, lift_features
+from siren_ns.registration.lift import LiftConfig, lift_features
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair, unusable_reason
 from siren_ns.registration.report import overlap_pictures, report_markdown
 from siren_ns.render.visibility import depth_buffers
@@ -128,9 +128,8 @@ def _check_output_dir(out: Path, inputs: list[Path]) -> None:
 
 def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Console,
                    cameras: Optional[list] = None) -> list[GaussianMap]:
-    """Every map with features of one encoder: lift them where missing or of another encoder; from the side its
-    training cameras look from, where `cameras` (`map_training_cameras` of each map) has them
-    (`captured_direction`)."""
+    """Every map with features of one encoder: lift them where missing or of another encoder, from views at its
+    training cameras where `cameras` (`map_training_cameras` of each map) has them (`lift_views`)."""
     from siren_ns.semantics import EncoderWeightsMissing, available_encoders
 
     have = {(m.encoder, m.features.shape[1]) for m in maps if m.features is not None}
@@ -154,7 +153,6 @@ def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Consol
     out = []
     for k, m in enumerate(maps):
         cams = cameras[k][0] if cameras else None
-        facing = None if cams is None else captured_direction(cams.c2w)
         why = ("has no features" if m.features is None else f"has '{m.encoder}' features" if m.encoder != enc
                else f"has {m.features.shape[1]}-wide features, unlike another map's" if len(have) > 1
                else "is lifted too, like the other maps")
@@ -162,14 +160,14 @@ def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Consol
         with console.status(f"{Path(m.source).name} {why}: lifting '{enc}' features from rendered views") as st:
             try:
                 m = lift_features(m, lift, lambda i, n: st.update(f"lifting '{enc}' features: view {i}/{n}"),
-                                  device=cfg.device, facing=facing)
+                                  device=cfg.device, training=cams)
             except EncoderWeightsMissing as e:
                 raise RegisterError(f"{m.source} {why} and encoder '{enc}' cannot run: {e}") from None
             except (KeyError, ValueError) as e:
                 raise RegisterError(f"{m.source}: lifting features failed: {e}") from None
         console.print(f"lifted '{enc}' features onto {Path(m.source).name} (it {why}) in {time.perf_counter() - t:.1f} "
                       f"s ({m.extra['lifted']['views']} views"
-                      + (f" on the side its {len(cams.c2w)} training cameras look from" if facing is not None else "")
+                      + f", {m.extra['lifted']['views_from']}"
                       + f", {m.extra['lifted']['seen_fraction']:.0%} of Gaussians seen)")
         out.append(m)
     return out
@@ -294,11 +292,12 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
     relevancy = _relevancy_fn(maps[0].encoder, cfg.queries) if cfg.queries else None
 
     target, results = maps[0], []
-    for path, source in zip(paths[1:], maps[1:]):
+    for path, source, (cams, _) in zip(paths[1:], maps[1:], training[1:]):
         with console.status(f"{path.name} → {paths[0].name}") as st:
             try:
                 res = register_pair(source, target, coarse, lambda stage: st.update(f"{path.name} → {paths[0].name}: {stage}"),
-                                    relevancy, replace(cfg.fine_stage, device=cfg.device) if cfg.fine else None)
+                                    relevancy, replace(cfg.fine_stage, device=cfg.device) if cfg.fine else None,
+                                    (cams, training[0][0]))
             except RegistrationError as e:
                 raise RegisterError(f"{path} → {paths[0]}: {e}; nothing was written") from None
         for name, r in res.routes.items():
@@ -315,7 +314,8 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
             f = res.fine
             console.print(f"  fine stage: {'refined' if f['refined'] else 'coarse kept'}, "
                           f"{'confirmed' if f['confirmed'] else 'not confirmed'} ({f['render_agreement']:.0%} of the "
-                          f"overlap's pixels agree), {res.seconds['fine']:.1f} s: {f['reason']}")
+                          f"overlap's pixels agree, {f['views'].get('kept', 0)} views, {f['views'].get('from', 'planned')}), "
+                          f"{res.seconds['fine']:.1f} s: {f['reason']}")
         console.print(f"{path.name} → {paths[0].name}: the {res.route} route wins, scale {res.T_target_source.s:.4g}, "
                       f"{res.seconds['total']:.1f} s")
         if not res.trusted and not cfg.force:

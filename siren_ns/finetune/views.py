@@ -1,4 +1,5 @@
-"""Cameras around one submap, in that submap's own frame: orbits (rings) plus random views."""
+"""Cameras of one submap, in that submap's own frame: at and near its training cameras where it has them (where
+the submap is reliable), else orbits (rings) plus random views."""
 
 from __future__ import annotations
 
@@ -9,12 +10,24 @@ import torch
 
 from siren_ns.gaussians import GaussianMap
 from siren_ns.render.cameras import PinholeCameras, intrinsics, look_at
-from siren_ns.render.view_planning import plan_views, principal_frame
+from siren_ns.render.view_planning import cameras_resampled, plan_views, principal_frame, spread_cameras
 
 
 @dataclass
 class ViewPlanConfig:
     """Which views are rendered from each submap."""
+
+    at_training_cameras: bool = True
+    """A submap with training cameras (a nerfstudio run whose dataset is found, a .ply with cameras.json) is
+    rendered at them, `orbit + inside + random` views in all: each camera once (a spread subset when there are
+    more), then copies of them moved by up to `jitter_deg` and `jitter_distance`. Its renders there are what it
+    was trained to reproduce; seen from elsewhere (behind a wall, from above a table) a submap shows what no photo
+    constrained, and finetuning on that teaches the fused map its artefacts. Maps without cameras get orbits and
+    random views."""
+    jitter_deg: float = 5.0
+    """Largest rotation of a jittered copy of a training camera, degrees."""
+    jitter_distance: float = 0.03
+    """Largest displacement of a jittered copy, as a fraction of the submap's robust box diagonal."""
 
     orbit: int = 24
     """Views on rings around the submap's least-spread axis, from both sides, looking inwards."""
@@ -67,9 +80,48 @@ def random_views(gmap: GaussianMap, n: int, width: int, height: int, seed: int =
     return PinholeCameras(c2w, intrinsics(fov_x_deg, width, height).expand(n, 3, 3).clone(), width, height)
 
 
-def plan_submap_views(gmap: GaussianMap, cfg: ViewPlanConfig, seed: int = 0) -> PinholeCameras:
-    """The orbit and inside views of `plan_views` (oriented, so that submaps of one place are seen the same
-    way up), then `cfg.random` random views, in the map's own frame. -> cfg.per_submap() cameras"""
+def _axis_angle(w: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices [M, 3, 3] of axis-angle vectors w [M, 3] (float64)."""
+    theta = w.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    k = w / theta
+    K = torch.zeros(len(w), 3, 3, dtype=w.dtype)
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K = K - K.transpose(1, 2)
+    th = theta[..., None]
+    return torch.eye(3, dtype=w.dtype) + torch.sin(th) * K + (1 - torch.cos(th)) * K @ K
+
+
+def training_camera_views(training, n: int, width: int, height: int, diag: float, jitter_deg: float,
+                          jitter_distance: float, seed: int = 0) -> PinholeCameras:
+    """n views at a map's training cameras (`TrainingCameras`): each once, in `spread_cameras` order, then
+    copies moved by a random rotation of up to `jitter_deg` about the camera centre and a random displacement of
+    up to `jitter_distance` × `diag`; each with its own field of view, all at about `width` × `height` pixels
+    (`cameras_resampled`), or at their own size where that is smaller (a map is not sharper than its photos)."""
+    order = spread_cameras(training.c2w, len(training.c2w))
+    idx = order.repeat(math.ceil(n / len(order)))[:n]
+    c2w = training.c2w.double()[idx].clone()
+    extra = torch.arange(n) >= len(order)
+    m = int(extra.sum())
+    if m:
+        g = torch.Generator().manual_seed(seed)
+        w = torch.nn.functional.normalize(torch.randn(m, 3, generator=g, dtype=torch.float64), dim=-1)
+        w = w * math.radians(jitter_deg) * torch.rand(m, 1, generator=g, dtype=torch.float64)
+        d = torch.nn.functional.normalize(torch.randn(m, 3, generator=g, dtype=torch.float64), dim=-1)
+        d = d * jitter_distance * diag * torch.rand(m, 1, generator=g, dtype=torch.float64)
+        c2w[extra, :3, :3] = _axis_angle(w) @ c2w[extra, :3, :3]
+        c2w[extra, :3, 3] += d
+    own = int(training.size[idx[0]].prod())
+    return cameras_resampled(c2w, training.K[idx], training.size[idx], min(width * height, own))
+
+
+def plan_submap_views(gmap: GaussianMap, cfg: ViewPlanConfig, seed: int = 0, training=None) -> PinholeCameras:
+    """In the map's own frame, cfg.per_submap() cameras: with `training` (the map's `TrainingCameras`, or None)
+    and `cfg.at_training_cameras`, `training_camera_views`; else the orbit and inside views of `plan_views`
+    (oriented, so that submaps of one place are seen the same way up), then `cfg.random` random views."""
+    if training is not None and cfg.at_training_cameras and cfg.per_submap() > 0:
+        _, _, lo, hi = principal_frame(gmap.means)
+        return training_camera_views(training, cfg.per_submap(), cfg.width, cfg.height, float((hi - lo).norm()),
+                                     cfg.jitter_deg, cfg.jitter_distance, seed)
     parts = []
     if cfg.orbit + cfg.inside > 0:
         parts.append(plan_views(gmap, cfg.orbit, cfg.inside, cfg.width, cfg.height, cfg.fov_x_deg,

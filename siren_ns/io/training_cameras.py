@@ -15,6 +15,7 @@ from torch import Tensor
 from siren_ns.io.nerfstudio_dataset import frame_pinhole
 from siren_ns.io.nerfstudio_run import read_run_config
 from siren_ns.geometry.frames import model_from_data
+from siren_ns.geometry.sim3 import Sim3
 
 
 @dataclass
@@ -27,6 +28,13 @@ class TrainingCameras:
     """[C, 3, 3]"""
     size: Tensor
     """[C, 2] width, height in pixels."""
+
+    def __len__(self) -> int:
+        return len(self.c2w)
+
+    def moved(self, T: Sim3) -> "TrainingCameras":
+        """The same cameras in another frame (T maps this frame into it)."""
+        return TrainingCameras(T.apply_to_poses(self.c2w.double()), self.K, self.size)
 
 
 def run_data_path(config: Path, data: str) -> Optional[Path]:

@@ -34,8 +34,10 @@ from siren_ns.registration.local_features import (LocalFeatureConfig, extract, f
                                                    mutual_ratio_matches)
 from siren_ns.registration.polish import PolishConfig, polish_icp
 from siren_ns.registration.ransac import RansacConfig, ransac_sim3
-from siren_ns.registration.verify import crop_to_box, in_box, overlap_views
+from siren_ns.registration.verify import crop_to_box, in_box, overlap_box, overlap_views
 from siren_ns.render import PinholeCameras, render_map
+from siren_ns.render.cameras import intrinsics, look_at
+from siren_ns.render.view_planning import spread_cameras
 
 
 @dataclass
@@ -44,6 +46,17 @@ class FineConfig:
 
     views: int = 12
     """Poses around the overlap at which both maps are rendered."""
+    views_from: Literal["auto", "plan", "cameras"] = "auto"
+    """Where the poses are: "plan", on rings around the overlap (`overlap_views`); "cameras", in the directions
+    of the training cameras of both maps (the source's moved by the estimate) that see the overlap, `views` of
+    them spread over the capture (`camera_views`); "auto", "cameras" where the maps bring at least
+    `min_camera_views` such cameras, else "plan". A map seen from where it was not captured (behind a wall, under
+    a table) shows what no photo constrained, and the two maps disagree there even when aligned."""
+    min_camera_views: int = 4
+    """"auto" views: fewer training cameras than this seeing the overlap, and the poses are planned."""
+    min_view_overlap: float = 0.5
+    """A training camera sees the overlap when at least this fraction of the overlap's Gaussians project into its
+    image, in front of it."""
     distances: tuple[float, ...] = (1.0, 0.6)
     """Camera distances, alternating, as multiples of the distance at which the overlap's box fills the view."""
     width: int = 320
@@ -97,6 +110,10 @@ class FineConfig:
     (`render_agreement`). Measured: correct results on the real fox pairs 0.17–0.19 (0.17–0.23 after
     refinement), on the generated hard suite 0.04–0.10 (geometric route, hard-4 and hard-plain-4: 0.04); the
     fox pair rotated by 10° 0.011, shifted by 5 % of its extent 0.000."""
+    geometric_tolerance: float = 0.002
+    """A refinement may raise the geometric cost by this fraction of itself (and must lower the photometric one).
+    Two separately trained maps' centres never coincide, so that cost is flat near the truth: on the stock
+    splatfacto fox pair a round that took the rotation error from 0.56° to 0.24° raised it by 0.04 %."""
     polish: PolishConfig = field(default_factory=PolishConfig)
     """Scaled ICP on the Gaussian centres, started from a refined transform."""
     rounds: int = 2
@@ -459,10 +476,52 @@ def _solve_sfm(keypoints_t, keypoints_s, matches_idx, cams, keep_idx, cfg: FineC
     return res.T_0_1, stats
 
 
+def seen_fraction(points: Tensor, c2w: Tensor, K: Tensor, size: Tensor) -> Tensor:
+    """Per camera, the fraction of `points` [P, 3] that project into its image in front of it.
+    c2w: [C, 4, 4] OpenCV axes; K: [C, 3, 3]; size: [C, 2] width, height -> [C]"""
+    w2c = torch.linalg.inv(c2w.double())
+    x = torch.einsum("cij,pj->cpi", w2c[:, :3, :3], points.double()) + w2c[:, None, :3, 3]  # [C, P, 3]
+    z = x[..., 2]
+    uv = torch.einsum("cij,cpj->cpi", K.double()[:, :2], x) / z.clamp_min(1e-12)[..., None]
+    wh = size.double()[:, None]
+    inside = (z > 0) & (uv >= 0).all(-1) & (uv < wh).all(-1)
+    return inside.double().mean(-1)
+
+
+def camera_views(focus: Tensor, T: Sim3, training: tuple, cfg: FineConfig) -> tuple[PinholeCameras | None, dict]:
+    """The fine stage's poses from the directions of the training cameras of both maps that see the overlap
+    `focus` [P, 3] (target frame), at the distances of `overlap_views` (the overlap's box fills the view at 1),
+    looking at the box's centre with the training camera's up: the captured side, seen like the planned poses.
+    training = (source's, target's) `TrainingCameras` or None each, in their maps' frames; the source's are moved
+    by T. -> (cameras or None when fewer than `cfg.min_camera_views` see the overlap, counts)"""
+    src, tgt = training
+    sets = [c for c in (tgt, None if src is None else src.moved(T)) if c is not None]
+    info = {"training_cameras": sum(len(c) for c in sets)}
+    if not sets:
+        return None, info
+    c2w = torch.cat([c.c2w.double() for c in sets])
+    K = torch.cat([c.K.double() for c in sets])
+    size = torch.cat([c.size.double() for c in sets])
+    sample = focus[torch.randperm(len(focus), generator=torch.Generator().manual_seed(cfg.seed))[:2000]]
+    sees = seen_fraction(sample, c2w, K, size) >= cfg.min_view_overlap
+    info["seeing_overlap"] = int(sees.sum())
+    if info["seeing_overlap"] < cfg.min_camera_views:
+        return None, info
+    idx = torch.nonzero(sees).squeeze(-1)[spread_cameras(c2w[sees], cfg.views)]
+    centre, _, _, hi = overlap_box(focus.double(), cfg.enlarge)
+    fill = 1.1 * float(hi.norm()) / math.tan(math.radians(cfg.fov_x_deg) / 2)
+    factor = torch.tensor([cfg.distances[i % len(cfg.distances)] for i in range(len(idx))], dtype=torch.float64)
+    direction = torch.nn.functional.normalize(c2w[idx, :3, 3] - centre, dim=-1)
+    poses = look_at(centre + fill * factor[:, None] * direction, centre.expand(len(idx), 3), -c2w[idx, :3, 1])
+    Ks = intrinsics(cfg.fov_x_deg, cfg.width, cfg.height).expand(len(idx), 3, 3).clone()
+    return PinholeCameras(poses.float(), Ks, cfg.width, cfg.height), info
+
+
 def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineConfig,
-           progress: Callable[[str], None] = lambda stage: None) -> FineResult:
+           progress: Callable[[str], None] = lambda stage: None, training: tuple = (None, None)) -> FineResult:
     """T_target_source refined from the coarse estimate (see the module's docstring). Never raises for lack of
-    overlap or matches: the coarse transform is kept, with the reason."""
+    overlap or matches: the coarse transform is kept, with the reason. training: the (source's, target's)
+    `TrainingCameras` in their maps' frames, or None each (`FineConfig.views_from`)."""
     t0 = time.perf_counter()
     seconds: dict = {}
     ext = target.robust_extent()
@@ -476,8 +535,22 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
     if len(focus) < 20:
         return keep_coarse(f"only {len(focus)} target Gaussians lie next to the moved source: no overlap to render",
                            {"planned": 0, "kept": 0}, [])
-    cams, centre, R, lo, hi = overlap_views(focus, cfg.views, cfg.width, cfg.height, cfg.enlarge, cfg.distances,
-                                            cfg.fov_x_deg, seed=cfg.seed + 2)
+    if cfg.views_from not in ("auto", "plan", "cameras"):
+        raise ValueError(f"unknown fine-stage views {cfg.views_from!r}: expected 'auto', 'plan' or 'cameras'")
+    cams, views_info = None, {}
+    if cfg.views_from != "plan":
+        cams, views_info = camera_views(focus, T_coarse, training, cfg)
+        if cams is None and cfg.views_from == "cameras":
+            return keep_coarse(f"only {views_info.get('seeing_overlap', 0)} of the maps' "
+                               f"{views_info['training_cameras']} training cameras see the overlap (views_from "
+                               f"'cameras', at least {cfg.min_camera_views} needed)", {"planned": 0, "kept": 0}, [])
+    if cams is None:
+        cams, centre, R, lo, hi = overlap_views(focus, cfg.views, cfg.width, cfg.height, cfg.enlarge, cfg.distances,
+                                                cfg.fov_x_deg, seed=cfg.seed + 2)
+        views_info["from"] = "planned"
+    else:
+        centre, R, lo, hi = overlap_box(focus, cfg.enlarge)
+        views_info["from"] = "training cameras"
     opaque = lambda m: m.select(m.opacities >= cfg.min_opacity).without_features()  # noqa: E731
     tgt = opaque(crop_to_box(target, centre, R, lo, hi))
     focus_centre = focus.mean(0)
@@ -501,14 +574,14 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
     progress(f"fine stage: rendering both maps at {len(cams)} poses")
     t = time.perf_counter()
     t_render = render(tgt)
-    s_render = coarse_render = render_source(T_coarse)
+    s_render = render_source(T_coarse)
     seconds["render"] = time.perf_counter() - t
 
     # Pose filter: both maps draw enough of the view, and their renders look alike.
     drawn_t = (t_render.alpha[..., 0] > 0.5).flatten(1).float().mean(1)
     drawn_s = (s_render.alpha[..., 0] > 0.5).flatten(1).float().mean(1)
     keep = (drawn_t >= cfg.min_drawn) & (drawn_s >= cfg.min_drawn)
-    views = {"planned": len(cams), "too_little_drawn": int((~keep).sum())}
+    views = dict(views_info, planned=len(cams), too_little_drawn=int((~keep).sum()))
     encoder_name = target.encoder if target.encoder else "xfeat"
     try:
         from siren_ns.semantics import get_encoder
@@ -554,13 +627,12 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
             t = time.perf_counter()
             s_render = render_source(T)
             seconds["render"] += time.perf_counter() - t
-        rendered = T
         cost, pixels = photometric_cost(t_render, s_render)
         gcost = geometric_cost(T)
-        estimates.append((cost, gcost, T))
+        estimates.append((cost, gcost, T, s_render))
         info: dict = {"cost": cost, "geometric_cost": gcost, "pixels": pixels}
         rounds.append(info)
-        if k > 0 and (cost > estimates[-2][0] or gcost > estimates[-2][1]):
+        if k > 0 and (cost > estimates[-2][0] or gcost > estimates[-2][1] * (1 + cfg.geometric_tolerance)):
             stop = f"round {k} raised the alignment cost"
             break
         if k == cfg.rounds:
@@ -620,24 +692,27 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
 
     # Never worse: a refinement replaces the coarse transform only if it lowers the photometric cost and does
     # not raise the geometric one (the objective the coarse stage's ICP polish minimised).
-    cost_before, gcost_before, _ = estimates[0]
-    better = [e for e in estimates[1:] if e[0] < cost_before and e[1] <= gcost_before]
-    best_cost, best_gcost, best_T = min(better, key=lambda e: e[0]) if better else estimates[0]
+    cost_before, gcost_before, _, _ = estimates[0]
+    better = [e for e in estimates[1:] if e[0] < cost_before and e[1] <= gcost_before * (1 + cfg.geometric_tolerance)]
+    best_cost, best_gcost, best_T, s_render = min(better, key=lambda e: e[0]) if better else estimates[0]
     if best_T is not T_coarse and cfg.polish.enabled:
-        # The renders' optimum lies within tenths of a degree of the truth on real maps; ICP on the centres,
-        # started there, is point-accurate (its basin is narrow, which the fine stage has just entered).
+        # ICP on the centres, started at the renders' optimum, can be point-accurate; but two separately trained
+        # maps' centres need not coincide (on the stock splatfacto fox pair it took a refined 0.06° to 0.16° and
+        # the scale error from 0.01 % to 0.9 %), so it is kept only if the renders agree at least as well.
         progress("fine stage: polishing the refined transform with scaled ICP")
-        pr = polish_icp(src_points, tgt.means.double(), best_T, ext,
-                        cfg.polish)
+        pr = polish_icp(src_points, tgt.means.double(), best_T, ext, cfg.polish)
+        kept = False
         if pr.accepted:
-            best_T = pr.T_target_source
-            best_gcost = geometric_cost(best_T)
-        stop += ", polished by ICP" if pr.accepted else ", ICP polish not kept"
+            t = time.perf_counter()
+            p_render = render_source(pr.T_target_source)
+            seconds["render"] += time.perf_counter() - t
+            p_cost, _ = photometric_cost(t_render, p_render)
+            if p_cost <= best_cost:
+                kept, best_T, best_cost, s_render = True, pr.T_target_source, p_cost, p_render
+                best_gcost = geometric_cost(best_T)
+        stop += (", polished by ICP" if kept else ", ICP polish not kept" if not pr.accepted
+                 else ", ICP polish not kept (it raised the photometric cost)")
     refined = best_T is not T_coarse
-    if best_T is T_coarse:
-        s_render = coarse_render
-    elif best_T is not rendered:
-        s_render = render_source(best_T)
     progress("fine stage: checking that both maps' renders agree")
     agreement = render_agreement(t_render, s_render, keep_idx, cfg.features)
     confirmed = confirmed and agreement >= cfg.min_render_agreement

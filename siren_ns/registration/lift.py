@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
-from typing import Callable, Literal, Optional
+from typing import TYPE_CHECKING, Callable, Literal, Optional
 
 import torch
 from torch import Tensor
@@ -23,8 +23,12 @@ from torch import Tensor
 from siren_ns.gaussians import GaussianMap
 from siren_ns.render import PinholeCameras, rasterize
 from siren_ns.render.rasterize import blend_weights
-from siren_ns.render.view_planning import content_length, image_size_for_length, plan_views
+from siren_ns.render.view_planning import (cameras_resampled, content_length, image_size_for_length, plan_views,
+                                           spread_cameras)
 from siren_ns.semantics import get_encoder, upsample
+
+if TYPE_CHECKING:
+    from siren_ns.io.training_cameras import TrainingCameras
 
 
 @dataclass
@@ -70,8 +74,14 @@ class LiftConfig:
     the weights (exactly Σ_p w_ip F(p) over the render's pixels); below 1, the RGB is rendered alone and the
     feature pass runs at this fraction of its size, F area-averaged to it (cheaper: the pass costs about in
     proportion to its pixels, and F is at the encoder's coarser resolution anyway)."""
+    views_from: Literal["auto", "plan", "cameras"] = "auto"
+    """Where the views are: "plan", planned from the map alone (rings around its box, `plan_views`); "cameras",
+    at the poses of the map's training cameras (where it is reliable), `outside_views` + `inside_views` of them
+    spread over the capture (`spread_cameras`), each with its own field of view, at `width` x `height` pixels
+    (the captured images' aspect ratio kept); "auto",
+    "cameras" where a map brings at least 4 of them, else "plan"."""
     facing_min_cos: float = 0.2
-    """Where the map's training cameras are known and look one way on average (a wall, a façade: a scene captured
+    """"plan" views of a map whose training cameras are known and look one way on average (a wall, a façade: a scene captured
     from one side, which from behind is a mess of needles), only views within this cosine of their mean viewing
     direction are kept: twice the views are planned and the first that pass are used (at most as many as
     `outside_views` + `inside_views`)."""
@@ -188,11 +198,23 @@ def captured_direction(c2w: Tensor, min_norm: float = 0.3) -> Optional[Tensor]:
     return mean / mean.norm() if mean.norm() >= min_norm else None
 
 
-def lift_views(gmap: GaussianMap, cfg: LiftConfig, facing: Optional[Tensor] = None) -> PinholeCameras:
-    """The views lifting renders, in order (interleaved, so that any prefix covers the map evenly).
-    facing: [3] unit, the direction the map was captured looking along (`captured_direction`): only views
-    within `cfg.facing_min_cos` of it are used (out of twice as many planned); the usual plan when fewer than
-    two pass."""
+def lift_views(gmap: GaussianMap, cfg: LiftConfig,
+               training: Optional["TrainingCameras"] = None) -> tuple[PinholeCameras, str]:
+    """The views lifting renders, in order (any prefix covers the map evenly), and where they come from in words
+    ("training cameras", "planned on the captured side", "planned").
+    training: the map's training cameras in its frame (`map_training_cameras`), or None. With "cameras" (or
+    "auto") views, a spread subset of them; with "plan" views of a map whose cameras look one way
+    (`captured_direction`), only planned views within `cfg.facing_min_cos` of that direction (out of twice as
+    many planned; the usual plan when fewer than two pass)."""
+    if cfg.views_from not in ("auto", "plan", "cameras"):
+        raise ValueError(f"unknown lifting views {cfg.views_from!r}: expected 'auto', 'plan' or 'cameras'")
+    n_views = cfg.outside_views + cfg.inside_views
+    if cfg.views_from == "cameras" and training is None:
+        raise ValueError("lifting views from training cameras (views_from 'cameras'), but the map has none")
+    if training is not None and (cfg.views_from == "cameras" or (cfg.views_from == "auto" and len(training.c2w) >= 4)):
+        idx = spread_cameras(training.c2w, n_views)
+        return cameras_resampled(training.c2w[idx], training.K[idx], training.size[idx],
+                                 cfg.width * cfg.height), "training cameras"
     if cfg.planning == "box":
         width, height, focal = cfg.width, cfg.height, None
     elif cfg.planning == "content":
@@ -200,25 +222,26 @@ def lift_views(gmap: GaussianMap, cfg: LiftConfig, facing: Optional[Tensor] = No
                                                      aspect=cfg.height / cfg.width, max_side=cfg.max_side)
     else:
         raise ValueError(f"unknown view planning {cfg.planning!r}: expected 'box' or 'content'")
-    cams = None
+    cams, how = None, "planned"
+    facing = None if training is None else captured_direction(training.c2w)
     if facing is not None:
         more = plan_views(gmap, 2 * cfg.outside_views, 2 * cfg.inside_views, width, height, oriented=cfg.oriented)
         ok = torch.nonzero(more.c2w[:, :3, 2].double() @ facing.double().cpu() > cfg.facing_min_cos).squeeze(-1)
         if len(ok) >= 2:
-            cams = more[ok[:cfg.outside_views + cfg.inside_views]]
+            cams, how = more[ok[:n_views]], "planned on the captured side"
     if cams is None:
         cams = plan_views(gmap, cfg.outside_views, cfg.inside_views, width, height, oriented=cfg.oriented)
     if focal is not None:
         cams.K[:, 0, 0] = cams.K[:, 1, 1] = focal
-    return cams
+    return cams, how
 
 
 def lift_sums(gmap: GaussianMap, cfg: LiftConfig, progress: Callable[[int, int], None] = lambda i, n: None,
-              device: str = "cpu", facing: Optional[Tensor] = None) -> tuple[Tensor, Tensor, dict]:
+              device: str = "cpu", training: Optional["TrainingCameras"] = None) -> tuple[Tensor, Tensor, dict]:
     """Σ over the views of `lift_views` of `weighted_feature_sums`, within `cfg.time_budget`.
     -> (sums [N, D], weights [N], stats: encoder name, views rendered, image sizes, seconds)"""
     encoder = get_encoder(cfg.encoder)
-    views = lift_views(gmap, cfg, facing)
+    views, how = lift_views(gmap, cfg, training)
     work = gmap.detach().to(device)
     means, quats, scales, opac, sh = work.means.float(), work.quats.float(), work.scales.float(), work.opacities.float(), work.sh.float()
     sums = torch.zeros(len(gmap), encoder.dim, device=device)
@@ -253,7 +276,7 @@ def lift_sums(gmap: GaussianMap, cfg: LiftConfig, progress: Callable[[int, int],
         weights += w
         done += 1
         progress(done, len(views))
-    stats = {"encoder": encoder.name, "views": done, "planned_views": len(views), "image_size": [W, H],
+    stats = {"encoder": encoder.name, "views": done, "planned_views": len(views), "views_from": how, "image_size": [W, H],
              "seconds": time.perf_counter() - t0}
     return sums, weights, stats
 
@@ -276,20 +299,23 @@ def features_from_sums(means: Tensor, sums: Tensor, weights: Tensor, min_weight:
 
 
 def lift_features(gmap: GaussianMap, cfg: LiftConfig, progress: Callable[[int, int], None] = lambda i, n: None,
-                  device: str = "cpu", facing: Optional[Tensor] = None) -> GaussianMap:
+                  device: str = "cpu", training: Optional["TrainingCameras"] = None) -> GaussianMap:
     """The map with per-Gaussian unit features (float16) from `cfg.encoder`, each the blending-weighted average
-    of the 2D features of the pixels it renders into over the planned views (those facing `facing`, see
-    `lift_views`); Gaussians no view saw take their nearest seen neighbour's feature. progress(i, n) after each
-    view. Raises ValueError when no Gaussian was seen."""
-    near_origin, _ = gmap.centred()  # features do not depend on the frame; renders far from the origin lose them
-    sums, weights, stats = lift_sums(near_origin, cfg, progress, device, facing)
+    of the 2D features of the pixels it renders into over the views of `lift_views` (`training`: the map's
+    training cameras in its frame, or None); Gaussians no view saw take their nearest seen neighbour's feature.
+    progress(i, n) after each view. Raises ValueError when no Gaussian was seen."""
+    near_origin, c = gmap.centred()  # features do not depend on the frame; renders far from the origin lose them
+    if training is not None:
+        c2w = training.c2w.double().clone()
+        c2w[:, :3, 3] -= c.to(c2w)
+        training = replace(training, c2w=c2w)
+    sums, weights, stats = lift_sums(near_origin, cfg, progress, device, training)
     try:
         feats, seen = features_from_sums(near_origin.means.to(device), sums, weights, cfg.min_weight)
     except ValueError:
         raise ValueError(f"{gmap.source}: no Gaussian was visible in any of the {stats['views']} rendered views") from None
     encoder = stats.pop("encoder")
     lifted = dict(stats, method="blending weights", planning=cfg.planning, image_scales=list(cfg.image_scales),
-                  rotations=cfg.rotations, seen_fraction=float(seen.float().mean()),
-                  facing=None if facing is None else facing.tolist())
+                  rotations=cfg.rotations, seen_fraction=float(seen.float().mean()))
     extra = dict(gmap.extra, lifted=lifted)
     return replace(gmap, features=feats.cpu().half(), encoder=encoder, extra=extra)

@@ -438,13 +438,14 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
 
 def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
                   progress: Callable[[str], None] = lambda stage: None, relevancy=None,
-                  fine: "FineConfig | None" = None) -> RegistrationResult:
+                  fine: "FineConfig | None" = None, training: tuple = (None, None)) -> RegistrationResult:
     """T_target_source for two maps, no initial guess. The semantic route needs per-Gaussian features of one
     encoder in both maps; `auto` falls back to the geometric route alone when they have none.
 
     fine: when given, the fine photometric stage refines the winning route's transform, and the trust decision
     is taken again on the refined transform (same support and depth checks), which the fine stage must also
-    confirm (its renders agree)."""
+    confirm (its renders agree). training: the (source's, target's) `TrainingCameras` in their maps' frames, or
+    None each: the fine stage renders at them (`FineConfig.views_from`)."""
     for name, m in (("source", source), ("target", target)):
         why = unusable_reason(m)
         if why:
@@ -518,7 +519,10 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
         from siren_ns.registration.fine import refine
 
         t1 = time.perf_counter()
-        fr = refine(source, target, T, fine, progress)
+        # The maps were centred: their cameras move with them.
+        training = tuple(None if c is None else c.moved(Sim3(1.0, torch.eye(3, dtype=torch.float64), -o.double()))
+                         for c, o in zip(training, (c_s, c_t)))
+        fr = refine(source, target, T, fine, progress, training)
         fine_info = fr.summary()
         fine_info["T_target_source"] = to_input(fr.T_target_source).to_dict()
         fine_info["T_target_source_coarse"] = to_input(T).to_dict()

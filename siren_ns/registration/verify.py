@@ -124,6 +124,14 @@ def _plane_distance(depth: Tensor, cams: PinholeCameras, plane: Tensor) -> Tenso
     return (X @ plane[:3] + plane[3]).abs()
 
 
+def overlap_box(points: Tensor, enlarge: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The robust box of `points` [P, 3] in their principal frame, enlarged by `enlarge` about its centre (no
+    side thinner than a thousandth of its diagonal) -> (centre [3], rotation [3, 3], lo [3], hi [3] = −lo)."""
+    centre, R, lo, hi = principal_frame(points)
+    half = enlarge * (hi - lo).clamp_min(1e-3 * (hi - lo).norm()) / 2
+    return centre, R, -half, half
+
+
 def overlap_views(points: Tensor, views: int, width: int, height: int, enlarge: float,
                   distances: tuple[float, ...] = (1.0,), fov_x_deg: float = 60.0,
                   seed: int = 1) -> tuple[PinholeCameras, Tensor, Tensor, Tensor, Tensor]:
@@ -132,8 +140,8 @@ def overlap_views(points: Tensor, views: int, width: int, height: int, enlarge: 
 
     -> (cameras, centre [3], rotation [3, 3] of the box's principal frame, lo [3], hi [3] of the enlarged box)
     """
-    centre, R, lo, hi = principal_frame(points)
-    half = enlarge * (hi - lo).clamp_min(1e-3 * (hi - lo).norm()) / 2
+    centre, R, lo, hi = overlap_box(points, enlarge)
+    half = hi
     tan = torch.tan(torch.deg2rad(torch.tensor(fov_x_deg / 2))).item()
     radius = 1.1 * half.norm().item() / tan
     rings = ring_cameras(torch.zeros(3, dtype=torch.float64), radius, views, width, height, fov_x_deg,

@@ -115,3 +115,33 @@ def image_size_for_length(gmap: GaussianMap, length: float, length_px: float, as
     w = max(multiple, int(round(width / multiple)) * multiple)
     h = max(multiple, int(round(aspect * w / multiple)) * multiple)
     return w, h, focal
+
+
+def spread_cameras(c2w: Tensor, count: int) -> Tensor:
+    """Indices [min(count, C)] of `count` cameras spread over the capture: farthest-point order on the camera
+    centres (scaled by their spread) and forward axes together, from the camera nearest the mean centre.
+    c2w: [C, 4, 4] camera-to-world, OpenCV axes. Any prefix of the order covers the capture evenly."""
+    c2w = c2w.double()
+    centres = c2w[:, :3, 3]
+    spread = (centres - centres.mean(0)).norm(dim=-1).median().clamp_min(1e-12)
+    key = torch.cat((centres / spread, c2w[:, :3, 2]), -1)  # [C, 6]
+    first = int((centres - centres.mean(0)).norm(dim=-1).argmin())
+    order, dist = [first], (key - key[first]).norm(dim=-1)
+    for _ in range(min(count, len(c2w)) - 1):
+        nxt = int(dist.argmax())
+        order.append(nxt)
+        dist = torch.minimum(dist, (key - key[nxt]).norm(dim=-1))
+    return torch.tensor(order, dtype=torch.long)
+
+
+def cameras_resampled(c2w: Tensor, K: Tensor, size: Tensor, pixels: int) -> PinholeCameras:
+    """Cameras with the poses `c2w` [C, 4, 4] and the fields of view of their own intrinsics K [C, 3, 3] at their
+    own sizes [C, 2] (width, height), all resampled to one image size of about `pixels` pixels with the first
+    camera's aspect ratio (portrait captures stay portrait)."""
+    w0, h0 = (float(v) for v in size[0])
+    f = math.sqrt(pixels / (w0 * h0))
+    width, height = max(8, int(round(w0 * f))), max(8, int(round(h0 * f)))
+    Ks = K.double().clone()
+    Ks[:, 0] *= width / size[:, 0:1].double()
+    Ks[:, 1] *= height / size[:, 1:2].double()
+    return PinholeCameras(c2w.float(), Ks.float(), width, height)
