@@ -64,6 +64,8 @@ OURS: dict[str, CoarseConfig] = {
 WITH_FINE = {"auto + fine (ns-siren-register)"}
 """Methods run with the fine stage after the coarse one (its defaults): what `ns-siren-register` does."""
 REFUSAL_METHOD = "auto (default)"
+"""The refusal check's method unless --refusal-method names another (`auto + fine ...` exercises the trust
+that the fine stage's confirmation may give a local support)."""
 PLAIN = "-plain"
 # The Open3D method names, kept here as plain strings so that `--help` works without importing open3d.
 OPEN3D_BASE = ("open3d-ransac-fpfh", "open3d-fgr", "open3d-icp-point-to-plane", "open3d-colored-icp",
@@ -282,11 +284,11 @@ def header(info: dict, args, seeds: list[int], methods: list[str]) -> str:
     ])
 
 
-def refusal_section(rows: dict[str, list[dict]]) -> str:
+def refusal_section(rows: dict[str, list[dict]], method: str = REFUSAL_METHOD) -> str:
     if not rows:
         return ""
     lines = ["### Refusals (disjoint crops, overlap 0)", "",
-             f"{REFUSAL_METHOD} on pairs with `overlap=0.0` (no object in both maps): every trusted result is a "
+             f"{method} on pairs with `overlap=0.0` (no object in both maps): every trusted result is a "
              f"false accept.", "",
              "| suite | runs | trusted (wrong) | refused | errors (refusal by exception) |", "|---|---|---|---|---|"]
     for suite, rs in rows.items():
@@ -322,6 +324,8 @@ def parse_args(argv=None):
     p.add_argument("--n-gaussians", type=int, default=None, help="override scene.n_gaussians (smaller, faster scenes)")
     p.add_argument("--max-points", type=int, default=30_000,
                    help="cap on each Open3D input cloud (seeded subsample); ours caps its filtered Gaussians alike")
+    p.add_argument("--refusal-method", default=REFUSAL_METHOD, metavar="METHOD",
+                   help="our method of the overlap-0 refusal check (one of --methods' names of ours)")
     p.add_argument("--refusal-seeds", type=int, default=None,
                    help=f"seeds of the overlap-0 refusal check per suite ({REFUSAL_METHOD}); default min(seeds, 10), "
                         f"0 = skip")
@@ -330,6 +334,8 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     if args.seeds < 1:
         p.error("--seeds must be at least 1")
+    if args.refusal_method not in OURS:
+        p.error(f"--refusal-method must be one of {', '.join(OURS)}")
     return args
 
 
@@ -355,14 +361,14 @@ def main(argv=None) -> dict:
         for s in args.suites:
             md += [suite_table(s, methods, aggs[s]), ""]
         if refusals:
-            md += [refusal_section(refusals), ""]
+            md += [refusal_section(refusals, args.refusal_method), ""]
         wall = time.perf_counter() - t_start
         md.append(f"Total wall time: {wall / 60:.1f} min.")
         result.clear()
         result.update(complete=complete, wall_seconds=wall, machine=info,
                       settings={"suites": args.suites, "seeds": seeds, "methods": methods,
                                 "n_gaussians": args.n_gaussians, "max_points": args.max_points,
-                                "refusal_seeds": n_ref, "refusal_method": REFUSAL_METHOD,
+                                "refusal_seeds": n_ref, "refusal_method": args.refusal_method,
                                 "success": {"re_deg_lt": RE_MAX_DEG, "te_pct_lt": TE_MAX_PCT}},
                       aggregates=aggs, runs=rows, refusals=refusals, markdown="\n".join(md))
         if args.json is not None:
@@ -423,15 +429,15 @@ def main(argv=None) -> dict:
                 pair, _ = make_pair(suite, seed, args.n_gaussians, overlap=0.0)
                 if suite.endswith(PLAIN):
                     pair = lifted_pair(pair)[0]
-                row = run_ours(REFUSAL_METHOD, pair, seed)
+                row = run_ours(args.refusal_method, pair, seed)
             except Exception as exc:  # noqa: BLE001
                 row = failed_row(f"scene generation: {type(exc).__name__}: {exc}", 0.0)
                 row.update(trusted=False, reason=row["error"])
-            row = {"suite": suite, "seed": seed, "method": REFUSAL_METHOD, "overlap": 0.0,
+            row = {"suite": suite, "seed": seed, "method": args.refusal_method, "overlap": 0.0,
                    "trusted": row["trusted"], "reason": row.get("reason"), "error": row.get("error"),
                    "seconds": row["seconds"], "support": row.get("support"), "s_est": row.get("s_est")}
             refusals[suite].append(row)
-            print(f"[{suite} seed {seed:2d}] refusal check (overlap 0) {REFUSAL_METHOD}: "
+            print(f"[{suite} seed {seed:2d}] refusal check (overlap 0) {args.refusal_method}: "
                   f"{'TRUSTED (false accept)' if row['trusted'] else 'refused'}  {row['seconds']:.2f}s  "
                   f"({(row['reason'] or '')[:140]})", flush=True)
         snapshot(complete=False)

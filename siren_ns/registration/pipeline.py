@@ -70,17 +70,22 @@ class CoarseConfig:
     matched target points occupy: support from one place (a repeated object) is not trusted."""
     min_coverage: int = 20
     """...and at least this many voxels."""
-    confirmed_min_coverage_fraction: float = 0.1
+    confirmed_min_coverage_fraction: float = 0.05
     """Support more local than `min_coverage_fraction` but covering at least this fraction is trusted when the
     fine stage vouches for the result: it confirms it with at least `confirmed_render_agreement` of the
     overlap's pixels agreeing, and every other check passes. Weak lifted features (plain maps from another
     trainer) match all over the map, so their correct results cover little of what was matched: nerfstudio
-    splatfacto maps of the fox capture, RE 0.07°, 13 %."""
+    splatfacto maps of the fox capture trained on the CPU, RE 0.07°, 13 %; trained on a GPU, 9 %. What the
+    coverage bar refuses, a repeated object matched to its twin, the render agreement refuses by itself
+    (twins: 0.012 and below)."""
     confirmed_render_agreement: float = 0.12
-    """See `confirmed_min_coverage_fraction`. Measured (fine stage's `render_agreement`): correct results on real
-    fox pairs 0.17–0.23; wrong ones 0.012 and below (the fox pair rotated by 10°: 0.011; twins matched across
-    disjoint crops, hard suite 0.0001–0.003, easy suite 0.0001–0.012); the fox map against its mirror image
-    0.096 (refused by the thickness check anyway)."""
+    """See `confirmed_min_coverage_fraction`. Measured (fine stage's `render_agreement`), poses planned around the
+    overlap: correct results on real fox pairs 0.17–0.23; wrong ones 0.012 and below (the fox pair rotated by
+    10°: 0.011; twins matched across disjoint crops, hard suite 0.0001–0.003, easy suite 0.0001–0.012); the
+    fox map against its mirror image 0.096 (refused by the thickness check anyway). Poses from the training
+    cameras' directions (`scripts/calibrate_trust.py --render-pairs`, held-out fox pair and stock splatfacto
+    GPU pair): the truth 0.247 and 0.152, rotated by 1–2° 0.107–0.227, by 5° 0.029 and 0.042, by 10° 0.021 and
+    0.006, shifted by 2 % of the extent 0.025 and 0.002, by 5 % 0.0002."""
     max_runner_up_ratio: float = 0.4
     """RANSAC's best hypothesis rotated far from the result (`ransac.distinct_deg`), refitted, must cover less
     than this fraction of the voxels the result's refit covers: where another rotation explains the
