@@ -39,11 +39,12 @@ def test_brute_force_nearest_of_an_empty_set_is_inf():
 def test_nearest_neighbours_on_the_cpu_is_the_tree():
     g = torch.Generator().manual_seed(1)
     points, x = torch.rand(200, 3, generator=g, dtype=torch.float64), torch.rand(50, 3, generator=g, dtype=torch.float64)
-    nn = NearestNeighbours(points)
-    assert nn._tree is not None
-    d, j = nn.query(x, 0.1)
     d_ref, j_ref = _tree_answer(x, points, 0.1)
-    assert torch.equal(d, d_ref) and torch.equal(j, j_ref)
+    for workers in (1, 2, None):  # threads split the queries, not the answers
+        nn = NearestNeighbours(points, workers)
+        assert nn._tree is not None
+        d, j = nn.query(x, 0.1)
+        assert torch.equal(d, d_ref) and torch.equal(j, j_ref)
 
 
 def test_the_polish_on_the_device_path_matches_the_tree(monkeypatch):

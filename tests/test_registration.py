@@ -19,7 +19,7 @@ from siren_ns.registration.match import MatchConfig, match
 from siren_ns.registration import pipeline as P
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair
 from siren_ns.registration.ransac import RansacConfig, ransac_sim3
-from siren_ns.registration.similarity import mutual_top_k
+from siren_ns.registration.similarity import crowd, mutual_top_k, top_k_grouped, top_k_stable
 
 
 def _objective(s, R, t, p, q, w, Hp=None, Hq=None, lam=0.0):
@@ -193,6 +193,38 @@ def test_mutual_top_k_equals_brute_force():
     assert torch.equal(ab.idx, S.topk(5, 1).indices)
     v, j = S.T.topk(5, 1)
     assert torch.allclose(ba.sims, v) and torch.equal(ba.idx, j)
+
+
+@pytest.mark.parametrize("m, group", [(3000, 64), (3008, 64), (2111, 32), (500, 64), (1100, 8)])
+def test_grouped_top_k_is_the_stable_sort_ties_included(m, group):
+    """The group-maxima top-k against a full stable sort: same values, same columns, on rows full of ties
+    (values on a coarse grid, repeated maxima across groups, a row of equal values) and widths that are not a
+    multiple of the group."""
+    g = torch.Generator().manual_seed(11)
+    x = torch.randn(300, m, generator=g)
+    x[:100] = torch.round(x[:100] * 4) / 4  # many ties at every rank
+    x[100:150, ::97] = 10.0  # equal maxima in many groups
+    x[150] = 0.5
+    x[151, :] = float("-inf")
+    x[151, 5] = 1.0
+    for k in (1, 5, 16):
+        v, j = top_k_grouped(x, k, group)
+        rv, rj = top_k_stable(x, k)
+        assert torch.equal(v, rv) and torch.equal(j, rj), k
+    rv, rj = top_k_stable(x, 16)
+    assert torch.equal(torch.gather(x, 1, rj), rv) and (rv[:, :-1] >= rv[:, 1:]).all()
+    ties = rv[:, :-1] == rv[:, 1:]
+    assert (rj[:, :-1][ties] < rj[:, 1:][ties]).all()  # equal values in column order
+
+
+def test_crowd_is_the_fraction_within_the_margin():
+    g = torch.Generator().manual_seed(12)
+    a = torch.nn.functional.normalize(torch.randn(5000, 16, generator=g), dim=-1)
+    b = torch.nn.functional.normalize(torch.randn(3000, 16, generator=g), dim=-1)
+    best = (a @ b.T).amax(1)
+    for chunk in (4096, 777):
+        got = crowd(a, b[:1000], best, 0.3, chunk)
+        assert torch.equal(got, (a @ b[:1000].T >= (best - 0.3)[:, None]).float().mean(1))
 
 
 def test_mutual_top_k_in_a_subspace_finds_the_exact_partners_with_exact_similarities():

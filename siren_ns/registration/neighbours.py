@@ -43,9 +43,12 @@ def _rows_fitting(device: torch.device, m: int) -> int:
 class NearestNeighbours:
     """Nearest point of a fixed set, for repeated queries, on the set's device."""
 
-    def __init__(self, points: Tensor):
-        """points: [M, 3]; a k-d tree when they are on the CPU."""
+    def __init__(self, points: Tensor, workers: int | None = None):
+        """points: [M, 3]; a k-d tree when they are on the CPU, queried by `workers` threads (None: as many as
+        torch uses; the answers do not depend on it). The ICP polish queries 30k points 30 times per route:
+        two threads halve that on 2 cores."""
         self.points = points
+        self.workers = workers or torch.get_num_threads()
         self._tree = None
         if points.device.type == "cpu":
             from scipy.spatial import cKDTree
@@ -57,5 +60,6 @@ class NearestNeighbours:
         within max_distance."""
         if self._tree is None:
             return brute_force_nearest(x.to(self.points), self.points, max_distance)
-        d, j = self._tree.query(x.detach().double().numpy(), k=1, distance_upper_bound=max_distance)
+        d, j = self._tree.query(x.detach().double().numpy(), k=1, distance_upper_bound=max_distance,
+                                workers=self.workers)
         return torch.from_numpy(d), torch.from_numpy(j).long()

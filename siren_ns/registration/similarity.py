@@ -31,13 +31,80 @@ def normalise_features(source: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
     return torch.nn.functional.normalize(s - mean, dim=-1), torch.nn.functional.normalize(t - mean, dim=-1)
 
 
-def _top_k_rows(a: Tensor, b: Tensor, k: int, chunk: int) -> TopK:
-    sims, idx = [], []
+GROUP = 64
+"""Columns per group of `top_k_grouped` in the similarity pass (32–256 cost about the same; 16 twice as much)."""
+
+
+def top_k_stable(x: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """The k largest entries of each row, descending, equal values in ascending column order (a full stable
+    sort: the reference `top_k_grouped` is tested against). x: [N, M] -> (values [N, k], indices [N, k])"""
+    v, j = torch.sort(x, dim=1, descending=True, stable=True)
+    return v[:, :k], j[:, :k]
+
+
+def _ties_redone(x: Tensor, v: Tensor, idx: Tensor, rows: Tensor) -> None:
+    """Rows whose k best values hold a tie, in `top_k_stable`'s order: every entry at least the k-th best value
+    (v[:, -1], exact), ordered by value and then by column. Writes into v, idx [N, k]."""
+    k = v.shape[1]
+    for r in rows.tolist():
+        cols = torch.nonzero(x[r] >= v[r, -1]).squeeze(1)  # ascending
+        order = torch.sort(x[r, cols], descending=True, stable=True).indices[:k]
+        v[r], idx[r] = x[r, cols[order]], cols[order]
+
+
+def top_k_grouped(x: Tensor, k: int, group: int = 64) -> tuple[Tensor, Tensor]:
+    """`top_k_stable(x, k)` (the same values and indices), found through the maxima of groups of `group` columns.
+
+    Each of a row's k largest entries lies in one of its k groups with the largest maxima (were one outside
+    them, those k maxima and it would be k + 1 entries at least as large), so the top-k runs over the k·group
+    gathered entries instead of all M, and its k-th value is the row's. Rows with a tie that could decide the
+    order or the set (torch.topk breaks ties in no stated order) are redone from every entry at least that
+    k-th value. On 2048×30000 floats, 2 cores: 0.025 s against torch.topk's 0.064 s.
+    x: [N, M] (M a multiple of `group`, else padded with -inf in a copy) -> (values [N, k], indices [N, k])"""
+    n, m = x.shape
+    if m <= 2 * k * group:  # too few groups to save anything
+        return top_k_stable(x, k)
+    if m % group:  # a copy: the similarity pass writes its products padded
+        x = torch.cat((x, x.new_full((n, -m % group), float("-inf"))), 1)
+        n, m = x.shape
+    xg = x.view(n, m // group, group)
+    gv, top = torch.topk(xg.amax(2), k + 1, dim=1)
+    top = top[:, :k].sort(1).values  # [N, k] groups, ascending
+    vals = torch.gather(xg, 1, top[:, :, None].expand(n, k, group)).reshape(n, k * group)
+    v, j = torch.topk(vals, k + 1, dim=1)
+    idx = torch.gather(top, 1, j[:, :k] // group) * group + j[:, :k] % group
+    # A tie among the k + 1 best gathered values, or between the k-th and (k+1)-th group maxima (an entry left
+    # outside may equal the k-th value).
+    tied = (v[:, 1:] == v[:, :-1]).any(1) | (gv[:, k - 1] == gv[:, k])
+    v = v[:, :k].contiguous()
+    if tied.any():
+        _ties_redone(x, v, idx, torch.nonzero(tied).squeeze(1))
+    return v, idx
+
+
+def _products(a: Tensor, b: Tensor, chunk: int, group: int = 1):
+    """(start row, a[start:start + chunk] @ b.T) for each chunk of a's rows, written into one reused buffer:
+    a fresh [chunk, M] product per chunk spends as much time in page faults as in the product (2048×30000
+    floats, 2 cores: 0.19 s against 0.12 s). The buffer is overwritten by the next chunk. Its columns are
+    padded with -inf to a multiple of `group`.
+    a: [N, D], b: [M, D] -> yields (int, [n, M padded])"""
+    pad = -len(b) % group
+    bT = torch.cat((b, b.new_zeros(pad, b.shape[1]))).T.contiguous()
+    buf = torch.empty(min(chunk, len(a)), len(b) + pad, dtype=torch.result_type(a, b), device=a.device)
     for i in range(0, len(a), chunk):
-        v, j = torch.topk(a[i:i + chunk] @ b.T, k, dim=1)
-        sims.append(v)
-        idx.append(j)
-    return TopK(torch.cat(sims), torch.cat(idx))
+        out = buf[:min(chunk, len(a) - i)]
+        torch.mm(a[i:i + chunk], bT, out=out)
+        if pad:
+            out[:, len(b):] = float("-inf")
+        yield i, out
+
+
+def _top_k_rows(a: Tensor, b: Tensor, k: int, chunk: int) -> TopK:
+    sims = torch.empty(len(a), k, dtype=torch.result_type(a, b), device=a.device)
+    idx = torch.empty(len(a), k, dtype=torch.long, device=a.device)
+    for i, prod in _products(a, b, chunk, GROUP):
+        sims[i:i + len(prod)], idx[i:i + len(prod)] = top_k_grouped(prod, k, GROUP)
+    return TopK(sims, idx)
 
 
 def _top_k_rows_reranked(a: Tensor, b: Tensor, a_low: Tensor, b_low: Tensor, k: int, shortlist: int,
@@ -45,8 +112,8 @@ def _top_k_rows_reranked(a: Tensor, b: Tensor, a_low: Tensor, b_low: Tensor, k: 
     """Each row's `shortlist` best rows of b by the low-dimensional product, then the k best of those by the
     exact cosine."""
     sims, idx = [], []
-    for i in range(0, len(a), chunk):
-        _, cand = torch.topk(a_low[i:i + chunk] @ b_low.T, shortlist, dim=1)
+    for i, prod in _products(a_low, b_low, chunk, GROUP):
+        _, cand = top_k_grouped(prod, shortlist, GROUP)
         for r in range(0, len(cand), rerank_rows):
             c = cand[r:r + rerank_rows]
             exact = torch.einsum("nd,nkd->nk", a[i + r:i + r + len(c)], b[c])
@@ -92,7 +159,11 @@ def crowd(a: Tensor, b_sample: Tensor, best: Tensor, margin: float, chunk: int =
     It says how ambiguous the best match is: a floor-like feature has thousands of equally good partners, a
     distinctive one a handful. a: [N, D], b_sample: [S, D] unit, best: [N] -> [N]
     """
-    out = torch.empty(len(a))
-    for i in range(0, len(a), chunk):
-        out[i:i + chunk] = (a[i:i + chunk] @ b_sample.T >= (best[i:i + chunk] - margin)[:, None]).float().mean(1)
+    out = torch.empty(len(a), device=a.device)
+    near = torch.empty(min(chunk, len(a)), len(b_sample), dtype=torch.bool, device=a.device)
+    for i, prod in _products(a, b_sample, chunk):
+        # A count over S in int32 (a bool sum counts in int64, at twice the time), divided by S: the mean of the
+        # 0/1 floats, exactly.
+        m = torch.ge(prod, (best[i:i + len(prod)] - margin)[:, None], out=near[:len(prod)])
+        out[i:i + len(prod)] = m.sum(1, dtype=torch.int32) / prod.shape[1]
     return out
