@@ -19,7 +19,7 @@ from siren_ns.registration.match import MatchConfig, match
 from siren_ns.registration import pipeline as P
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair
 from siren_ns.registration.ransac import RansacConfig, ransac_sim3
-from siren_ns.registration.similarity import crowd, mutual_top_k, top_k_grouped, top_k_stable
+from siren_ns.registration.similarity import crowd, mutual_top_k, top_k_grouped
 
 
 def _objective(s, R, t, p, q, w, Hp=None, Hq=None, lam=0.0):
@@ -196,10 +196,10 @@ def test_mutual_top_k_equals_brute_force():
 
 
 @pytest.mark.parametrize("m, group", [(3000, 64), (3008, 64), (2111, 32), (500, 64), (1100, 8)])
-def test_grouped_top_k_is_the_stable_sort_ties_included(m, group):
-    """The group-maxima top-k against a full stable sort: same values, same columns, on rows full of ties
-    (values on a coarse grid, repeated maxima across groups, a row of equal values) and widths that are not a
-    multiple of the group."""
+def test_grouped_top_k_is_torch_topk_ties_included(m, group):
+    """The group-maxima top-k against torch.topk over whole rows: same values, same columns, on rows full of
+    ties (values on a coarse grid, equal maxima in many groups, a row of equal values, -inf) and widths that
+    are not a multiple of the group."""
     g = torch.Generator().manual_seed(11)
     x = torch.randn(300, m, generator=g)
     x[:100] = torch.round(x[:100] * 4) / 4  # many ties at every rank
@@ -209,12 +209,10 @@ def test_grouped_top_k_is_the_stable_sort_ties_included(m, group):
     x[151, 5] = 1.0
     for k in (1, 5, 16):
         v, j = top_k_grouped(x, k, group)
-        rv, rj = top_k_stable(x, k)
+        rv, rj = torch.topk(x, k, dim=1)
         assert torch.equal(v, rv) and torch.equal(j, rj), k
-    rv, rj = top_k_stable(x, 16)
-    assert torch.equal(torch.gather(x, 1, rj), rv) and (rv[:, :-1] >= rv[:, 1:]).all()
-    ties = rv[:, :-1] == rv[:, 1:]
-    assert (rj[:, :-1][ties] < rj[:, 1:][ties]).all()  # equal values in column order
+    v, j = top_k_grouped(x[200:], 16, group)  # rows without ties: the gathered entries alone answer
+    assert torch.equal(j, torch.topk(x[200:], 16, dim=1).indices)
 
 
 def test_crowd_is_the_fraction_within_the_margin():

@@ -35,35 +35,21 @@ GROUP = 64
 """Columns per group of `top_k_grouped` in the similarity pass (32–256 cost about the same; 16 twice as much)."""
 
 
-def top_k_stable(x: Tensor, k: int) -> tuple[Tensor, Tensor]:
-    """The k largest entries of each row, descending, equal values in ascending column order (a full stable
-    sort: the reference `top_k_grouped` is tested against). x: [N, M] -> (values [N, k], indices [N, k])"""
-    v, j = torch.sort(x, dim=1, descending=True, stable=True)
-    return v[:, :k], j[:, :k]
-
-
-def _ties_redone(x: Tensor, v: Tensor, idx: Tensor, rows: Tensor) -> None:
-    """Rows whose k best values hold a tie, in `top_k_stable`'s order: every entry at least the k-th best value
-    (v[:, -1], exact), ordered by value and then by column. Writes into v, idx [N, k]."""
-    k = v.shape[1]
-    for r in rows.tolist():
-        cols = torch.nonzero(x[r] >= v[r, -1]).squeeze(1)  # ascending
-        order = torch.sort(x[r, cols], descending=True, stable=True).indices[:k]
-        v[r], idx[r] = x[r, cols[order]], cols[order]
-
-
 def top_k_grouped(x: Tensor, k: int, group: int = 64) -> tuple[Tensor, Tensor]:
-    """`top_k_stable(x, k)` (the same values and indices), found through the maxima of groups of `group` columns.
+    """`torch.topk(x, k, dim=1)`, found through the maxima of groups of `group` columns: the same values and,
+    on the CPU, the same indices.
 
     Each of a row's k largest entries lies in one of its k groups with the largest maxima (were one outside
     them, those k maxima and it would be k + 1 entries at least as large), so the top-k runs over the k·group
-    gathered entries instead of all M, and its k-th value is the row's. Rows with a tie that could decide the
-    order or the set (torch.topk breaks ties in no stated order) are redone from every entry at least that
-    k-th value. On 2048×30000 floats, 2 cores: 0.025 s against torch.topk's 0.064 s.
+    gathered entries instead of all M. Where the k + 1 best gathered values, or the k-th and (k+1)-th group
+    maxima, hold a tie, the gathered entries need not give torch.topk's choice among equal values (it
+    depends on where in the row they stand): those rows are redone by torch.topk on the whole row, which
+    treats each row alone. Every other row has one answer. On 2048×30000 floats, 2 cores: 0.038 s against
+    torch.topk's 0.087 s.
     x: [N, M] (M a multiple of `group`, else padded with -inf in a copy) -> (values [N, k], indices [N, k])"""
     n, m = x.shape
     if m <= 2 * k * group:  # too few groups to save anything
-        return top_k_stable(x, k)
+        return torch.topk(x, k, dim=1)
     if m % group:  # a copy: the similarity pass writes its products padded
         x = torch.cat((x, x.new_full((n, -m % group), float("-inf"))), 1)
         n, m = x.shape
@@ -78,7 +64,8 @@ def top_k_grouped(x: Tensor, k: int, group: int = 64) -> tuple[Tensor, Tensor]:
     tied = (v[:, 1:] == v[:, :-1]).any(1) | (gv[:, k - 1] == gv[:, k])
     v = v[:, :k].contiguous()
     if tied.any():
-        _ties_redone(x, v, idx, torch.nonzero(tied).squeeze(1))
+        rows = torch.nonzero(tied).squeeze(1)
+        v[rows], idx[rows] = torch.topk(x[rows], k, dim=1)
     return v, idx
 
 
