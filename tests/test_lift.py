@@ -296,3 +296,18 @@ def test_gsplat_sums_match_cpu_sums():
                                          cam.K[0].to(dev), 64, 48, _features_of, 4, sh_degree=1)
     for a, b in zip(out["cpu"], out["cuda"]):
         torch.testing.assert_close(b.cpu(), a, atol=2e-3, rtol=2e-3)
+
+
+def test_lifting_at_training_cameras_follows_a_map_far_from_its_origin(monkeypatch):
+    """The map is lifted centred; its cameras move with it: the same features as the map near the origin."""
+    monkeypatch.setattr(lift_module, "get_encoder", lambda name: StubEncoder())
+    near = random_map(40, sh_degree=0, seed=5, size=0.2)
+    eye = torch.tensor([[2.5, 0, 0.5], [0, 2.5, 0.5], [-2.5, 0, 0.5], [0, -2.5, 0.5]], dtype=torch.float64)
+    c2w = look_at(eye, torch.zeros_like(eye), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    cfg = LiftConfig(encoder="stub", outside_views=4, inside_views=0, width=24, height=16, rotations=1)
+    offset = Sim3(1.0, torch.eye(3, dtype=torch.float64), torch.tensor([300.0, -200.0, 50.0], dtype=torch.float64))
+    far = near.transformed(offset)
+    a = lift_features(near, cfg, training=_cameras(c2w, 24, 16))
+    b = lift_features(far, cfg, training=_cameras(c2w, 24, 16).moved(offset))
+    assert a.extra["lifted"]["views_from"] == "training cameras" and a.extra["lifted"]["seen_fraction"] > 0.5
+    torch.testing.assert_close(b.features.float(), a.features.float(), atol=2e-3, rtol=0)

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 
 from siren_ns.gaussians import GaussianMap
+from siren_ns.geometry.sim3 import Sim3
 from siren_ns.render import PinholeCameras, rasterize
 from siren_ns.render.rasterize import blend_weights
 from siren_ns.render.view_planning import (cameras_resampled, content_length, image_size_for_length, plan_views,
@@ -77,14 +78,14 @@ class LiftConfig:
     views_from: Literal["auto", "plan", "cameras"] = "auto"
     """Where the views are: "plan", planned from the map alone (rings around its box, `plan_views`); "cameras",
     at the poses of the map's training cameras (where it is reliable), `outside_views` + `inside_views` of them
-    spread over the capture (`spread_cameras`), each with its own field of view, at `width` x `height` pixels
-    (the captured images' aspect ratio kept); "auto",
-    "cameras" where a map brings at least 4 of them, else "plan"."""
+    spread over the capture (`spread_cameras`), each with its own field of view, at `width` x `height` pixels'
+    worth (the photos' aspect ratio kept); "auto", "cameras" where a map brings at least 4 of them, else
+    "plan"."""
     facing_min_cos: float = 0.2
-    """"plan" views of a map whose training cameras are known and look one way on average (a wall, a façade: a scene captured
-    from one side, which from behind is a mess of needles), only views within this cosine of their mean viewing
-    direction are kept: twice the views are planned and the first that pass are used (at most as many as
-    `outside_views` + `inside_views`)."""
+    """"plan" views of a map whose training cameras are known and look one way on average (a wall, a façade: a
+    scene captured from one side, which from behind is a mess of needles): only views within this cosine of
+    their mean viewing direction are kept; twice the views are planned and the first that pass are used (at most
+    as many as `outside_views` + `inside_views`)."""
     min_weight: float = 1e-3
     """A Gaussian counts as seen when its blending weights over all views sum to at least this (in pixels);
     the others take their nearest seen neighbour's feature."""
@@ -211,7 +212,7 @@ def lift_views(gmap: GaussianMap, cfg: LiftConfig,
     n_views = cfg.outside_views + cfg.inside_views
     if cfg.views_from == "cameras" and training is None:
         raise ValueError("lifting views from training cameras (views_from 'cameras'), but the map has none")
-    if training is not None and (cfg.views_from == "cameras" or (cfg.views_from == "auto" and len(training.c2w) >= 4)):
+    if training is not None and (cfg.views_from == "cameras" or (cfg.views_from == "auto" and len(training) >= 4)):
         idx = spread_cameras(training.c2w, n_views)
         return cameras_resampled(training.c2w[idx], training.K[idx], training.size[idx],
                                  cfg.width * cfg.height), "training cameras"
@@ -306,9 +307,7 @@ def lift_features(gmap: GaussianMap, cfg: LiftConfig, progress: Callable[[int, i
     progress(i, n) after each view. Raises ValueError when no Gaussian was seen."""
     near_origin, c = gmap.centred()  # features do not depend on the frame; renders far from the origin lose them
     if training is not None:
-        c2w = training.c2w.double().clone()
-        c2w[:, :3, 3] -= c.to(c2w)
-        training = replace(training, c2w=c2w)
+        training = training.moved(Sim3(1.0, torch.eye(3, dtype=torch.float64), -c.double()))
     sums, weights, stats = lift_sums(near_origin, cfg, progress, device, training)
     try:
         feats, seen = features_from_sums(near_origin.means.to(device), sums, weights, cfg.min_weight)
