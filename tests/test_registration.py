@@ -311,7 +311,7 @@ def test_local_support_is_trusted_only_when_the_fine_stage_vouches_for_it(monkey
     above what any pair reaches) is trusted when the fine stage confirms it with enough agreeing pixels."""
     from siren_ns.registration import fine as F
 
-    def stub(source, target, T, cfg, progress):
+    def stub(source, target, T, cfg, progress, training=(None, None)):
         return F.FineResult(T, False, confirmed, "stub", {}, [], 0.1, 0.1, {}, render_agreement=agreement)
 
     monkeypatch.setattr(F, "refine", stub)
