@@ -31,24 +31,19 @@ import torch
 from siren_ns.bench.pairs import SUITES, make_registration_pair, mirrored
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry import metrics
+from siren_ns.geometry.axis_angle import axis_angle_to_rotmat
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration import pipeline as P
 from siren_ns.registration.ransac import support
 from siren_ns.registration.verify import depth_agreement
 
 
-def _rot(axis: torch.Tensor, deg: float) -> torch.Tensor:
-    a = torch.nn.functional.normalize(axis.double(), dim=0)
-    K = torch.tensor([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]], dtype=torch.float64)
-    th = math.radians(deg)
-    return torch.eye(3, dtype=torch.float64) + math.sin(th) * K + (1 - math.cos(th)) * K @ K
-
-
 def perturbations(T: Sim3, centre: torch.Tensor, extent: float, g: torch.Generator) -> list[tuple[str, Sim3]]:
     """Wrong transforms around the truth: rotations about `centre` (target frame), shifts, scalings."""
     out = [("true", T)]
     for deg in (0.3, 1, 2, 5, 10, 30, 90, 180):
-        R = _rot(torch.randn(3, generator=g, dtype=torch.float64), deg)
+        R = axis_angle_to_rotmat(torch.nn.functional.normalize(torch.randn(3, generator=g, dtype=torch.float64), dim=0)
+                                 * math.radians(deg))
         about = Sim3(1.0, R, centre - R @ centre)
         out.append((f"rot{deg}", about @ T))
     for frac in (0.003, 0.01, 0.02, 0.05, 0.1, 0.25):
@@ -119,15 +114,17 @@ def evaluate(name: str, source: GaussianMap, target: GaussianMap, T_true: Sim3, 
     return rows
 
 
+def _range(xs) -> str:
+    """min / median / max (count) of the finite values of xs."""
+    x = torch.tensor([v for v in xs if math.isfinite(v)], dtype=torch.float64)
+    return f"{x.min():.3f} / {x.median():.3f} / {x.max():.3f} ({len(x)})" if len(x) else "—"
+
+
 def summarise(rows: list[dict]) -> str:
     """Per route and signal: its range over correct transforms, over wrong ones, and over the nearly right wrong
     ones (RE < 3° and TE < 3 %, where a threshold may reasonably fall either way)."""
     lines = ["| signal | route | correct: min / median / max | wrong: min / median / max | wrong, RE < 3° and TE < 3 % |",
              "|---|---|---|---|---|"]
-
-    def rng(xs):
-        x = torch.tensor([v for v in xs if math.isfinite(v)], dtype=torch.float64)
-        return f"{x.min():.3f} / {x.median():.3f} / {x.max():.3f} ({len(x)})" if len(x) else "—"
 
     for route in sorted({r["route"] for r in rows if "inlier_fraction" in r and "case" in r}):
         rr = [r for r in rows if r["route"] == route and "inlier_fraction" in r]
@@ -135,7 +132,7 @@ def summarise(rows: list[dict]) -> str:
             ok = [r[sig] for r in rr if r["correct"]]
             bad = [r[sig] for r in rr if not r["correct"]]
             near = [r[sig] for r in rr if not r["correct"] and r["RE"] < 3 and r["TE"] < 3]
-            lines.append(f"| {sig} | {route} | {rng(ok)} | {rng(bad)} | {rng(near)} |")
+            lines.append(f"| {sig} | {route} | {_range(ok)} | {_range(bad)} | {_range(near)} |")
     return "\n".join(lines)
 
 
@@ -196,16 +193,12 @@ def summarise_render(rows: list[dict]) -> str:
     lines = ["| views | correct: min / median / max | wrong: min / median / max | wrong, RE < 3° and TE < 3 % |",
              "|---|---|---|---|"]
 
-    def rng(xs):
-        x = torch.tensor([v for v in xs if math.isfinite(v)], dtype=torch.float64)
-        return f"{x.min():.3f} / {x.median():.3f} / {x.max():.3f} ({len(x)})" if len(x) else "—"
-
     for views in ("plan", "cameras"):
         key = f"render_agreement_{views}"
         rr = [r for r in rows if key in r]
-        lines.append(f"| {views} | {rng([r[key] for r in rr if r['correct']])} | "
-                     f"{rng([r[key] for r in rr if not r['correct']])} | "
-                     f"{rng([r[key] for r in rr if not r['correct'] and r['RE'] < 3 and r['TE'] < 3])} |")
+        lines.append(f"| {views} | {_range([r[key] for r in rr if r['correct']])} | "
+                     f"{_range([r[key] for r in rr if not r['correct']])} | "
+                     f"{_range([r[key] for r in rr if not r['correct'] and r['RE'] < 3 and r['TE'] < 3])} |")
     return "\n".join(lines)
 
 

@@ -10,11 +10,13 @@ import pytest
 import torch
 
 from siren_ns.bench.pairs import SUITES, make_registration_pair
+from siren_ns.geometry.axis_angle import axis_angle_to_rotmat
 from siren_ns.geometry.metrics import rotation_error_deg, scale_error_pct, translation_error_pct
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration import fine as F
 from siren_ns.registration.local_features import LocalFeatureConfig, extract, flow_matches, match_keypoints
 from siren_ns.render.cameras import PinholeCameras, intrinsics, look_at
+from siren_ns.render.visibility import seen_fraction
 
 
 def _skew(w):
@@ -24,7 +26,7 @@ def _skew(w):
 @pytest.mark.parametrize("w", [[0.0, 0.0, 0.0], [1e-7, -2e-7, 3e-7], [0.3, -0.2, 0.5], [2.0, 1.0, -0.5]])
 def test_rotation_is_the_matrix_exponential(w):
     w = torch.tensor(w, dtype=torch.float64)
-    torch.testing.assert_close(F._rotation(w), torch.linalg.matrix_exp(_skew(w)), atol=1e-12, rtol=0)
+    torch.testing.assert_close(axis_angle_to_rotmat(w), torch.linalg.matrix_exp(_skew(w)), atol=1e-12, rtol=0)
 
 
 def _cameras(n=4, width=64, height=48):
@@ -55,7 +57,7 @@ def test_reprojection_refinement_recovers_a_known_residual_despite_outliers():
     cams = _cameras(4, 640, 480)  # 0.1 px of noise is then about 0.01° a match
     X = (torch.rand(400, 3, generator=g, dtype=torch.float64) - 0.5) * 1.5  # target points
     c = X.mean(0)
-    R = F._rotation(torch.tensor([0.01, -0.02, 0.015], dtype=torch.float64))
+    R = axis_angle_to_rotmat(torch.tensor([0.01, -0.02, 0.015], dtype=torch.float64))
     D_true = Sim3(1.02, R, c + torch.tensor([0.01, -0.02, 0.005], dtype=torch.float64) - 1.02 * R @ c)
     P = D_true.inverse().apply(X)  # the moved source's points
     view = torch.arange(400) % 4
@@ -122,7 +124,7 @@ def self_pair():
     cfg = SUITES["easy"](0)
     pair = make_registration_pair(dataclasses.replace(cfg, scene=dataclasses.replace(cfg.scene, n_gaussians=6000)))
     target = pair.target.without_features()
-    T_true = Sim3(1.7, F._rotation(torch.tensor([0.2, -0.4, 1.0], dtype=torch.float64)),
+    T_true = Sim3(1.7, axis_angle_to_rotmat(torch.tensor([0.2, -0.4, 1.0], dtype=torch.float64)),
                   torch.tensor([3.0, -1.0, 2.0], dtype=torch.float64))
     return target.transformed(T_true.inverse()), target, T_true
 
@@ -130,7 +132,7 @@ def self_pair():
 def _perturbed(source, target, T_true, deg, shift):
     ext = target.robust_extent()
     c = target.means.double().mean(0)
-    R = F._rotation(torch.nn.functional.normalize(torch.tensor([0.3, -0.5, 0.8], dtype=torch.float64), dim=0)
+    R = axis_angle_to_rotmat(torch.nn.functional.normalize(torch.tensor([0.3, -0.5, 0.8], dtype=torch.float64), dim=0)
                     * math.radians(deg))
     return Sim3(1.01, R, c - 1.01 * R @ c + shift * ext * torch.tensor([0.6, 0.0, -0.8], dtype=torch.float64)) @ T_true
 
@@ -190,7 +192,7 @@ def test_seen_fraction_matches_a_per_point_projection():
     c2w[2] = look_at(eye[2:], 2 * eye[2:], torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))[0]  # looks away
     K = intrinsics(50.0, 64, 48, dtype=torch.float64).expand(3, 3, 3)
     size = torch.tensor([[64, 48]] * 3, dtype=torch.float64)
-    got = F.seen_fraction(pts, c2w, K, size)
+    got = seen_fraction(pts, c2w, K, size)
     for c in range(3):
         seen = 0
         for p in pts:

@@ -166,9 +166,8 @@ def _with_features(maps: list[GaussianMap], cfg: RegisterConfig, console: Consol
             except (KeyError, ValueError) as e:
                 raise RegisterError(f"{m.source}: lifting features failed: {e}") from None
         console.print(f"lifted '{enc}' features onto {Path(m.source).name} (it {why}) in {time.perf_counter() - t:.1f} "
-                      f"s ({m.extra['lifted']['views']} views"
-                      + f", {m.extra['lifted']['views_from']}"
-                      + f", {m.extra['lifted']['seen_fraction']:.0%} of Gaussians seen)")
+                      f"s ({m.extra['lifted']['views']} views, {m.extra['lifted']['views_from']}, "
+                      f"{m.extra['lifted']['seen_fraction']:.0%} of Gaussians seen)")
         out.append(m)
     return out
 

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import torch
 
 from siren_ns.gaussians import GaussianMap
+from siren_ns.geometry.axis_angle import axis_angle_to_rotmat
 from siren_ns.render.cameras import PinholeCameras, intrinsics, look_at
 from siren_ns.render.view_planning import cameras_resampled, plan_views, principal_frame, spread_cameras
 
@@ -80,24 +81,13 @@ def random_views(gmap: GaussianMap, n: int, width: int, height: int, seed: int =
     return PinholeCameras(c2w, intrinsics(fov_x_deg, width, height).expand(n, 3, 3).clone(), width, height)
 
 
-def _axis_angle(w: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices [M, 3, 3] of axis-angle vectors w [M, 3] (float64)."""
-    theta = w.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    k = w / theta
-    K = torch.zeros(len(w), 3, 3, dtype=w.dtype)
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K = K - K.transpose(1, 2)
-    th = theta[..., None]
-    return torch.eye(3, dtype=w.dtype) + torch.sin(th) * K + (1 - torch.cos(th)) * K @ K
-
-
 def training_camera_views(training, n: int, width: int, height: int, diag: float, jitter_deg: float,
                           jitter_distance: float, seed: int = 0) -> PinholeCameras:
     """n views at a map's training cameras (`TrainingCameras`): each once, in `spread_cameras` order, then
     copies moved by a random rotation of up to `jitter_deg` about the camera centre and a random displacement of
     up to `jitter_distance` × `diag`; each with its own field of view, all at about `width` × `height` pixels
     (`cameras_resampled`), or at their own size where that is smaller (a map is not sharper than its photos)."""
-    order = spread_cameras(training.c2w, len(training.c2w))
+    order = spread_cameras(training.c2w, len(training))
     idx = order.repeat(math.ceil(n / len(order)))[:n]
     c2w = training.c2w.double()[idx].clone()
     extra = torch.arange(n) >= len(order)
@@ -108,7 +98,7 @@ def training_camera_views(training, n: int, width: int, height: int, diag: float
         w = w * math.radians(jitter_deg) * torch.rand(m, 1, generator=g, dtype=torch.float64)
         d = torch.nn.functional.normalize(torch.randn(m, 3, generator=g, dtype=torch.float64), dim=-1)
         d = d * jitter_distance * diag * torch.rand(m, 1, generator=g, dtype=torch.float64)
-        c2w[extra, :3, :3] = _axis_angle(w) @ c2w[extra, :3, :3]
+        c2w[extra, :3, :3] = axis_angle_to_rotmat(w) @ c2w[extra, :3, :3]
         c2w[extra, :3, 3] += d
     own = int(training.size[idx[0]].prod())
     return cameras_resampled(c2w, training.K[idx], training.size[idx], min(width * height, own))

@@ -38,6 +38,11 @@ class Sim3:
         return Sim3(1.0, torch.eye(3), torch.zeros(3))
 
     @staticmethod
+    def translation(t: Tensor) -> "Sim3":
+        """x ↦ x + t."""
+        return Sim3(1.0, torch.eye(3), t)
+
+    @staticmethod
     def from_matrix(T: Tensor) -> "Sim3":
         """From a 4x4 matrix [[sR, t], [0, 1]]."""
         T = torch.as_tensor(T, dtype=torch.float64)

@@ -29,15 +29,17 @@ import torch
 from torch import Tensor
 
 from siren_ns.gaussians import GaussianMap
+from siren_ns.geometry.axis_angle import axis_angle_to_rotmat
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration.local_features import (LocalFeatureConfig, extract, flow_matches, match_keypoints,
                                                    mutual_ratio_matches)
 from siren_ns.registration.polish import PolishConfig, polish_icp
 from siren_ns.registration.ransac import RansacConfig, ransac_sim3
-from siren_ns.registration.verify import crop_to_box, in_box, overlap_box, overlap_views
+from siren_ns.registration.verify import box_views, crop_to_box, fill_distance, in_box, overlap_box
 from siren_ns.render import PinholeCameras, render_map
 from siren_ns.render.cameras import intrinsics, look_at
 from siren_ns.render.view_planning import spread_cameras
+from siren_ns.render.visibility import seen_fraction
 
 
 @dataclass
@@ -47,7 +49,7 @@ class FineConfig:
     views: int = 12
     """Poses around the overlap at which both maps are rendered."""
     views_from: Literal["auto", "plan", "cameras"] = "auto"
-    """Where the poses are: "plan", on rings around the overlap (`overlap_views`); "cameras", in the directions
+    """Where the poses are: "plan", on rings around the overlap's box (`box_views`); "cameras", in the directions
     of the training cameras of both maps (the source's moved by the estimate) that see the overlap, `views` of
     them spread over the capture (`camera_views`); "auto", "cameras" where the maps bring at least
     `min_camera_views` such cameras, else "plan". A map seen from where it was not captured (behind a wall, under
@@ -288,19 +290,6 @@ def _solve_depth(matches, t_render, s_render, cams, keep_idx, cfg: FineConfig, e
     return D, stats
 
 
-def _rotation(w: Tensor) -> Tensor:
-    """Rodrigues: axis-angle [3] -> [3, 3], differentiable at 0."""
-    theta2 = (w * w).sum()
-    K = torch.zeros(3, 3, dtype=w.dtype)
-    K = K.index_put((torch.tensor([2, 1, 0, 2, 1, 0]), torch.tensor([1, 2, 2, 0, 0, 1])),
-                    torch.stack((w[0], -w[0], w[1], -w[1], w[2], -w[2])))
-    small = theta2 < 1e-12
-    theta = torch.sqrt(torch.where(small, torch.ones_like(theta2), theta2))
-    a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
-    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / (theta * theta))
-    return torch.eye(3, dtype=w.dtype) + a * K + b * (K @ K)
-
-
 def _project(X: Tensor, proj: Tensor) -> Tensor:
     """X: [M, 3] world points, proj: [M, 3, 4] K [R | t] -> [M, 2] pixels."""
     x = torch.einsum("mij,mj->mi", proj[:, :, :3], X) + proj[:, :, 3]
@@ -323,7 +312,7 @@ def refine_reprojection(p: Tensor, q: Tensor, xy_s: Tensor, xy_t: Tensor, view: 
 
     def residuals(x: Tensor, m: tuple[Tensor, ...]) -> Tensor:
         pm, qm, proj, xy_tm, xy_sm = m
-        R, t, s = _rotation(x[:3]), x[3:6], torch.exp(x[6])
+        R, t, s = axis_angle_to_rotmat(x[:3]), x[3:6], torch.exp(x[6])
         fwd = (pm - c) @ R.T * s + c + t
         back = ((qm - c - t) @ R) / s + c
         return torch.cat((_project(fwd, proj) - xy_tm, _project(back, proj) - xy_sm), -1)  # [M, 4]
@@ -365,7 +354,7 @@ def refine_reprojection(p: Tensor, q: Tensor, xy_s: Tensor, xy_t: Tensor, view: 
         if int(keep.sum()) < 3:
             break
         x = solve(x, keep)
-    R, t, s = _rotation(x[:3]).detach(), x[3:6].detach(), float(torch.exp(x[6]))
+    R, t, s = axis_angle_to_rotmat(x[:3]).detach(), x[3:6].detach(), float(torch.exp(x[6]))
     # D(X) = s R (X − c) + c + t
     return Sim3(s, R, c + t - s * (R @ c)), errors(x)
 
@@ -442,7 +431,7 @@ def photometric_step(t_render, s_render, cams: PinholeCameras, centre: Tensor, s
     w = torch.where(r.abs() <= huber, torch.ones_like(r), huber / r.abs().clamp_min(1e-12))
     N = A.T @ (w[:, None] * A)
     delta = torch.linalg.solve(N + 1e-9 * torch.diag(N.diagonal()), A.T @ (w * r))
-    R = _rotation(delta[:3])
+    R = axis_angle_to_rotmat(delta[:3])
     sc = float(torch.exp(delta[6]))
     D = Sim3(sc, R, centre + delta[3:6] - sc * (R @ centre))
     return D, {"pixels": int(len(c)), "photometric_residual": float(r.abs().mean())}
@@ -476,43 +465,32 @@ def _solve_sfm(keypoints_t, keypoints_s, matches_idx, cams, keep_idx, cfg: FineC
     return res.T_0_1, stats
 
 
-def seen_fraction(points: Tensor, c2w: Tensor, K: Tensor, size: Tensor) -> Tensor:
-    """Per camera, the fraction of `points` [P, 3] that project into its image in front of it.
-    c2w: [C, 4, 4] OpenCV axes; K: [C, 3, 3]; size: [C, 2] width, height -> [C]"""
-    w2c = torch.linalg.inv(c2w.double())
-    x = torch.einsum("cij,pj->cpi", w2c[:, :3, :3], points.double()) + w2c[:, None, :3, 3]  # [C, P, 3]
-    z = x[..., 2]
-    uv = torch.einsum("cij,cpj->cpi", K.double()[:, :2], x) / z.clamp_min(1e-12)[..., None]
-    wh = size.double()[:, None]
-    inside = (z > 0) & (uv >= 0).all(-1) & (uv < wh).all(-1)
-    return inside.double().mean(-1)
-
-
-def camera_views(focus: Tensor, T: Sim3, training: tuple, cfg: FineConfig) -> tuple[PinholeCameras | None, dict]:
+def camera_views(focus: Tensor, box: tuple[Tensor, Tensor, Tensor], T: Sim3, training: tuple,
+                 cfg: FineConfig) -> tuple[PinholeCameras | None, dict]:
     """The fine stage's poses from the directions of the training cameras of both maps that see the overlap
-    `focus` [P, 3] (target frame), at the distances of `overlap_views` (the overlap's box fills the view at 1),
-    looking at the box's centre with the training camera's up: the captured side, seen like the planned poses.
-    training = (source's, target's) `TrainingCameras` or None each, in their maps' frames; the source's are moved
-    by T. -> (cameras or None when fewer than `cfg.min_camera_views` see the overlap, counts)"""
+    `focus` [P, 3] (target frame), looking at the centre of the overlap's box (centre [3], rotation [3, 3],
+    half-sides [3]) from the distances of `box_views`, with the training camera's up: the captured side, seen
+    like the planned poses. training = (source's, target's) `TrainingCameras` or None each, in their maps'
+    frames; the source's are moved by T. -> (cameras or None when fewer than `cfg.min_camera_views` see the
+    overlap, counts)"""
     src, tgt = training
     sets = [c for c in (tgt, None if src is None else src.moved(T)) if c is not None]
     info = {"training_cameras": sum(len(c) for c in sets)}
     if not sets:
         return None, info
     c2w = torch.cat([c.c2w.double() for c in sets])
-    K = torch.cat([c.K.double() for c in sets])
-    size = torch.cat([c.size.double() for c in sets])
     sample = focus[torch.randperm(len(focus), generator=torch.Generator().manual_seed(cfg.seed))[:2000]]
+    K, size = torch.cat([c.K for c in sets]), torch.cat([c.size for c in sets])
     sees = seen_fraction(sample, c2w, K, size) >= cfg.min_view_overlap
     info["seeing_overlap"] = int(sees.sum())
     if info["seeing_overlap"] < cfg.min_camera_views:
         return None, info
     idx = torch.nonzero(sees).squeeze(-1)[spread_cameras(c2w[sees], cfg.views)]
-    centre, _, _, hi = overlap_box(focus.double(), cfg.enlarge)
-    fill = 1.1 * float(hi.norm()) / math.tan(math.radians(cfg.fov_x_deg) / 2)
+    centre, _, half = box
     factor = torch.tensor([cfg.distances[i % len(cfg.distances)] for i in range(len(idx))], dtype=torch.float64)
     direction = torch.nn.functional.normalize(c2w[idx, :3, 3] - centre, dim=-1)
-    poses = look_at(centre + fill * factor[:, None] * direction, centre.expand(len(idx), 3), -c2w[idx, :3, 1])
+    eye = centre + fill_distance(half, cfg.fov_x_deg) * factor[:, None] * direction
+    poses = look_at(eye, centre.expand(len(idx), 3), -c2w[idx, :3, 1])
     Ks = intrinsics(cfg.fov_x_deg, cfg.width, cfg.height).expand(len(idx), 3, 3).clone()
     return PinholeCameras(poses.float(), Ks, cfg.width, cfg.height), info
 
@@ -537,20 +515,18 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
                            {"planned": 0, "kept": 0}, [])
     if cfg.views_from not in ("auto", "plan", "cameras"):
         raise ValueError(f"unknown fine-stage views {cfg.views_from!r}: expected 'auto', 'plan' or 'cameras'")
+    centre, R, lo, hi = overlap_box(focus, cfg.enlarge)
     cams, views_info = None, {}
     if cfg.views_from != "plan":
-        cams, views_info = camera_views(focus, T_coarse, training, cfg)
+        cams, views_info = camera_views(focus, (centre, R, hi), T_coarse, training, cfg)
         if cams is None and cfg.views_from == "cameras":
             return keep_coarse(f"only {views_info.get('seeing_overlap', 0)} of the maps' "
                                f"{views_info['training_cameras']} training cameras see the overlap (views_from "
                                f"'cameras', at least {cfg.min_camera_views} needed)", {"planned": 0, "kept": 0}, [])
+    views_info["from"] = "planned" if cams is None else "training cameras"
     if cams is None:
-        cams, centre, R, lo, hi = overlap_views(focus, cfg.views, cfg.width, cfg.height, cfg.enlarge, cfg.distances,
-                                                cfg.fov_x_deg, seed=cfg.seed + 2)
-        views_info["from"] = "planned"
-    else:
-        centre, R, lo, hi = overlap_box(focus, cfg.enlarge)
-        views_info["from"] = "training cameras"
+        cams = box_views(centre, R, hi, cfg.views, cfg.width, cfg.height, cfg.distances, cfg.fov_x_deg,
+                         seed=cfg.seed + 2)
     opaque = lambda m: m.select(m.opacities >= cfg.min_opacity).without_features()  # noqa: E731
     tgt = opaque(crop_to_box(target, centre, R, lo, hi))
     focus_centre = focus.mean(0)

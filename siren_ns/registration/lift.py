@@ -307,7 +307,7 @@ def lift_features(gmap: GaussianMap, cfg: LiftConfig, progress: Callable[[int, i
     progress(i, n) after each view. Raises ValueError when no Gaussian was seen."""
     near_origin, c = gmap.centred()  # features do not depend on the frame; renders far from the origin lose them
     if training is not None:
-        training = training.moved(Sim3(1.0, torch.eye(3, dtype=torch.float64), -c.double()))
+        training = training.moved(Sim3.translation(-c))
     sums, weights, stats = lift_sums(near_origin, cfg, progress, device, training)
     try:
         feats, seen = features_from_sums(near_origin.means.to(device), sums, weights, cfg.min_weight)

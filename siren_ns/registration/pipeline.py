@@ -467,7 +467,7 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
     t0 = time.perf_counter()
     (source, c_s), (target, c_t) = source.to("cpu").centred(), target.to("cpu").centred()
     # Everything below works on the centred maps; transforms are reported between the maps as given.
-    to_input = lambda T: Sim3(1.0, torch.eye(3), c_t) @ T @ Sim3(1.0, torch.eye(3), -c_s)  # noqa: E731
+    to_input = lambda T: Sim3.translation(c_t) @ T @ Sim3.translation(-c_s)  # noqa: E731
 
     progress("extracting Gaussians")
     cand_s, cand_t = prefilter(source, cfg.extract, g), prefilter(target, cfg.extract, g)
@@ -525,8 +525,7 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
 
         t1 = time.perf_counter()
         # The maps were centred: their cameras move with them.
-        training = tuple(None if c is None else c.moved(Sim3(1.0, torch.eye(3, dtype=torch.float64), -o.double()))
-                         for c, o in zip(training, (c_s, c_t)))
+        training = tuple(None if c is None else c.moved(Sim3.translation(-o)) for c, o in zip(training, (c_s, c_t)))
         fr = refine(source, target, T, fine, progress, training)
         fine_info = fr.summary()
         fine_info["T_target_source"] = to_input(fr.T_target_source).to_dict()

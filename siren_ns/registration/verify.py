@@ -132,20 +132,17 @@ def overlap_box(points: Tensor, enlarge: float) -> tuple[Tensor, Tensor, Tensor,
     return centre, R, -half, half
 
 
-def overlap_views(points: Tensor, views: int, width: int, height: int, enlarge: float,
-                  distances: tuple[float, ...] = (1.0,), fov_x_deg: float = 60.0,
-                  seed: int = 1) -> tuple[PinholeCameras, Tensor, Tensor, Tensor, Tensor]:
-    """Views on rings around the robust box of `points` [P, 3] (target frame), enlarged by `enlarge`, looking at
-    it: the box fills the view at distance 1; the views alternate over `distances` (multiples of that).
+def fill_distance(half: Tensor, fov_x_deg: float) -> float:
+    """Distance from a box's centre at which a view of `fov_x_deg` sees the whole box (half-sides `half` [3])."""
+    return 1.1 * half.norm().item() / torch.tan(torch.deg2rad(torch.tensor(fov_x_deg / 2))).item()
 
-    -> (cameras, centre [3], rotation [3, 3] of the box's principal frame, lo [3], hi [3] of the enlarged box)
-    """
-    centre, R, lo, hi = overlap_box(points, enlarge)
-    half = hi
-    tan = torch.tan(torch.deg2rad(torch.tensor(fov_x_deg / 2))).item()
-    radius = 1.1 * half.norm().item() / tan
-    rings = ring_cameras(torch.zeros(3, dtype=torch.float64), radius, views, width, height, fov_x_deg,
-                         elevations_deg=(35.0, -35.0, 65.0, -65.0), seed=seed)
+
+def box_views(centre: Tensor, R: Tensor, half: Tensor, views: int, width: int, height: int,
+              distances: tuple[float, ...] = (1.0,), fov_x_deg: float = 60.0, seed: int = 1) -> PinholeCameras:
+    """Views on rings around a box (centre [3], rotation [3, 3] of its frame, half-sides [3]) looking at it: the
+    box fills the view at distance 1 (`fill_distance`); the views alternate over `distances` (multiples of that)."""
+    rings = ring_cameras(torch.zeros(3, dtype=torch.float64), fill_distance(half, fov_x_deg), views, width, height,
+                         fov_x_deg, elevations_deg=(35.0, -35.0, 65.0, -65.0), seed=seed)
     c2w = rings.c2w.double()
     factor = torch.tensor([distances[i % len(distances)] for i in range(views)], dtype=torch.float64)
     c2w[:, :3, 3] *= factor[:, None]
@@ -153,7 +150,18 @@ def overlap_views(points: Tensor, views: int, width: int, height: int, enlarge: 
     to_world[:3, :3], to_world[:3, 3] = R, centre
     c2w = (to_world @ c2w).float()
     K = intrinsics(fov_x_deg, width, height).expand(len(c2w), 3, 3).clone()
-    return PinholeCameras(c2w, K, width, height), centre, R, -half, half
+    return PinholeCameras(c2w, K, width, height)
+
+
+def overlap_views(points: Tensor, views: int, width: int, height: int, enlarge: float,
+                  distances: tuple[float, ...] = (1.0,), fov_x_deg: float = 60.0,
+                  seed: int = 1) -> tuple[PinholeCameras, Tensor, Tensor, Tensor, Tensor]:
+    """`box_views` of the robust box of `points` [P, 3] (target frame), enlarged by `enlarge` (`overlap_box`).
+
+    -> (cameras, centre [3], rotation [3, 3] of the box's principal frame, lo [3], hi [3] of the enlarged box)
+    """
+    centre, R, lo, hi = overlap_box(points, enlarge)
+    return box_views(centre, R, hi, views, width, height, distances, fov_x_deg, seed), centre, R, lo, hi
 
 
 def depth_agreement(source: GaussianMap, target: GaussianMap, T_target_source: Sim3, focus: Tensor,

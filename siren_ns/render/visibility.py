@@ -52,6 +52,25 @@ def depth_buffers(gmap: GaussianMap, c2w: Tensor, K: Tensor, sizes: Tensor, max_
                         depths)
 
 
+def project_into(points: Tensor, c2w: Tensor, K: Tensor, width: int, height: int) -> tuple[Tensor, Tensor, Tensor]:
+    """points [P, 3] float64 seen by one camera (c2w [4, 4] OpenCV axes, K [3, 3]) -> (pixels [P, 2], camera-z
+    depth [P], inside [P]: in front of the camera and within its width × height image)."""
+    R, t = c2w[:3, :3].double(), c2w[:3, 3].double()
+    local = (points - t) @ R  # Rᵀ (x − t)
+    z = local[:, 2]
+    uv = (local @ K.double().T)[:, :2] / z.clamp_min(1e-12)[:, None]
+    inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+    return uv, z, inside
+
+
+def seen_fraction(points: Tensor, c2w: Tensor, K: Tensor, size: Tensor) -> Tensor:
+    """Per camera, the fraction of `points` [P, 3] that project into its image in front of it (a frustum test,
+    no occlusion). c2w: [C, 4, 4] OpenCV axes; K: [C, 3, 3]; size: [C, 2] width, height -> [C] float64"""
+    x = points.detach().double().cpu()
+    return torch.tensor([project_into(x, c2w[c], K[c], *(float(v) for v in size[c]))[2].double().mean()
+                         for c in range(len(c2w))], dtype=torch.float64)
+
+
 def views_seeing(points: Tensor, buffers: DepthBuffers, tolerance: float) -> Tensor:
     """How many of the buffers' cameras saw each point: it projects inside the image, in front of the camera,
     and not behind the map's surface there by more than `tolerance` of that surface's depth.
@@ -62,11 +81,7 @@ def views_seeing(points: Tensor, buffers: DepthBuffers, tolerance: float) -> Ten
     n = torch.zeros(len(x), dtype=torch.long)
     for i, depth in enumerate(buffers.depth):
         h, w = depth.shape
-        R, t = buffers.c2w[i, :3, :3], buffers.c2w[i, :3, 3]
-        local = (x - t) @ R  # Rᵀ (x − t)
-        z = local[:, 2]
-        uv = (local @ buffers.K[i].T)[:, :2] / z.clamp_min(1e-12)[:, None]
-        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        uv, z, inside = project_into(x, buffers.c2w[i], buffers.K[i], w, h)
         u = uv[:, 0].clamp(0, w - 1).long()
         v = uv[:, 1].clamp(0, h - 1).long()
         n += (inside & (z <= depth.double()[v, u] * (1 + tolerance))).long()
