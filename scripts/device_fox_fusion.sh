@@ -9,6 +9,8 @@
 # $OUT/finetune_eval.json, $OUT/pair.json, $OUT/transform.json, $OUT/finetune_renders.png.
 # The work stays in the repository's ignored bench_out/device_fox, so that it may be split over two calls on one
 # warm machine (each under the 600 s limit): STAGE=train (the three runs), then STAGE=fusion (the rest).
+# FUSION_ARGS go to bench_fox_fusion.py, e.g. a second finetuning of the same registration:
+#   STAGE=fusion FUSION_ARGS="--label planned --no-at-training-cameras --reuse-registration" bash scripts/device_fox_fusion.sh
 set -o pipefail
 . "$(dirname "$0")/device_env.sh"
 T0=$(date +%s)
@@ -29,10 +31,10 @@ echo "pair trained at $(( $(date +%s) - T0 )) s"
 reg="--force"
 python3 -c "import open3d" 2>/dev/null || reg="--force --coarse.route semantic"
 python3 scripts/bench_fox_fusion.py "$FOX"/heldout --device cuda --iterations "$FT_ITERS" --save-every "$FT_SAVE" \
-  --views 48 --view-size 480 360 --register-args="$reg" 2>&1 | grep --line-buffered -v "^I20"
-cp "$FOX"/heldout/fusion_eval/finetune_eval.json "$OUT/" 2>/dev/null
+  --views 48 --view-size 480 360 --register-args="$reg" ${FUSION_ARGS:-} 2>&1 | grep --line-buffered -v "^I20"
+cp "$FOX"/heldout/fusion_eval/*_eval.json "$OUT/" 2>/dev/null
 cp "$FOX"/heldout/fusion_eval/registration/transform.json "$OUT/" 2>/dev/null
-cp "$FOX"/heldout/fusion_eval/finetune_renders.png "$OUT/" 2>/dev/null
+cp "$FOX"/heldout/fusion_eval/*_renders.png "$OUT/" 2>/dev/null
 echo "total $(( $(date +%s) - T0 )) s"
 }
 main 2>&1 | tee "$OUT/log.txt"
