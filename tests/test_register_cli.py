@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from siren_ns.bench.pairs import SUITES, make_registration_pair
+from siren_ns.bench.synthetic import with_background_shell
 from siren_ns.cli.register import RegisterConfig, RegisterError, run
 from siren_ns.geometry.metrics import rotation_error_deg
 from siren_ns.geometry.sim3 import Sim3
@@ -65,8 +66,10 @@ def test_two_maps_register_fuse_and_write_everything(maps, tmp_path):
     assert rotation_error_deg(T.R, pair.T_target_source.R) < 1.0
     assert torch.allclose(torch.tensor(saved["T_target_source"]["matrix"], dtype=torch.float64), T.matrix())
     assert saved["pairs"][0]["T_target_source_data_frames"] is None  # .ply maps have no data frame
-    assert saved["inputs"] == [{"path": str(root / "a.ply"), "gaussians": len(pair.target), "lifted": None},
-                               {"path": str(root / "b.ply"), "gaussians": len(pair.source), "lifted": None}]
+    assert [{k: i[k] for k in ("path", "gaussians", "lifted")} for i in saved["inputs"]] == [
+        {"path": str(root / "a.ply"), "gaussians": len(pair.target), "lifted": None},
+        {"path": str(root / "b.ply"), "gaussians": len(pair.source), "lifted": None}]
+    assert not any(i["content"]["cropped"] for i in saved["inputs"])
     fused = read_map(out / "fused.ply")
     dropped = doc["fused"]["duplicates_dropped"]
     assert 0 < dropped < len(pair.source)  # the overlap's duplicates (default dedupe radius)
@@ -311,3 +314,20 @@ def test_maps_whose_encoder_cannot_run_here_are_lifted_with_the_lift_encoder(map
     assert all(m.encoder == "xfeat" and m.features.shape[1] == lifted[0].features.shape[1] for m in lifted)
     text = console.export_text()
     assert "encoder 'openclip' cannot run here" in text and "(it has 'openclip' features)" in text
+
+
+def test_maps_with_a_background_shell_register_by_their_content_and_fuse_whole(maps, tmp_path):
+    root, pair = maps
+    a, b = with_background_shell(pair.target, len(pair.target), seed=1), with_background_shell(pair.source, len(pair.source), seed=2)
+    write_ply(a, tmp_path / "a.ply")
+    write_ply(b, tmp_path / "b.ply")
+    (tmp_path / "gt.json").write_text(json.dumps({"matrix": pair.T_target_source.matrix().tolist()}))
+    doc = run(_semantic_cfg(tmp_path / "out", source=tmp_path / "b.ply", target=tmp_path / "a.ply",
+                            gt_transform=tmp_path / "gt.json"))
+    assert doc["pairs"][0]["trusted"] and doc["pairs"][0]["errors"]["final"]["RE_deg"] < 1.0
+    content = [i["content"] for i in doc["inputs"]]
+    assert all(c["cropped"] for c in content)
+    assert [c["of"] for c in content] == [len(a), len(b)] and content[0]["kept"] <= len(pair.target)
+    assert doc["pairs"][0]["counts"]["gaussians"] == {"source": content[1]["kept"], "target": content[0]["kept"]}
+    fused = read_map(tmp_path / "out" / "fused.ply")
+    assert len(fused) == len(a) + len(b) - doc["fused"]["duplicates_dropped"]  # the shells are fused too

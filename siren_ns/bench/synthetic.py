@@ -9,7 +9,7 @@ robots' trained maps are two independent estimates of one room.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -248,3 +248,18 @@ def make_scene(cfg: SceneConfig = SceneConfig()) -> GaussianMap:
     layout = make_layout(cfg)
     g = torch.Generator().manual_seed(cfg.seed + 1_000_003)
     return gaussians_from_surfaces(*sample_surfaces(layout, cfg.n_gaussians, g), cfg, g, f"synthetic(seed={cfg.seed})")
+
+
+def with_background_shell(gmap: GaussianMap, n: int, radius_factor: float = 4.0, seed: int = 0) -> GaussianMap:
+    """`gmap` and `n` large opaque Gaussians on a sphere `radius_factor` times its robust extent from its centre
+    (what splatfacto's random initialisation leaves around a scene)."""
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = gmap.robust_box()
+    d = torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=torch.float64), dim=-1)
+    means = ((lo + hi) / 2 + radius_factor * (hi - lo).norm() * d).float()
+    big = gmap.log_scales.amax() + math.log(4.0)
+    shell = replace(
+        gmap.select(torch.zeros(n, dtype=torch.long)), means=means,
+        log_scales=torch.full((n, 3), float(big)), quats=torch.tensor([[1.0, 0, 0, 0]]).expand(n, 4).clone(),
+        opacity_logits=torch.full((n, 1), 2.0))
+    return GaussianMap.concat([gmap, shell])

@@ -26,6 +26,7 @@ from siren_ns.io.fused_record import FusedRecord, Submap, write_fused_record
 from siren_ns.io.training_cameras import map_training_cameras
 from siren_ns.method.run_format import write_nerfstudio_run
 from siren_ns.registration.contest import describe
+from siren_ns.registration.content import ContentConfig, content_mask, with_features_of
 from siren_ns.geometry.frames import in_data_frames
 from siren_ns.registration.fuse import FuseConfig, best_seen, fuse
 from siren_ns.registration.fine import FineConfig
@@ -94,6 +95,9 @@ class RegisterConfig:
     overrides its device)."""
     lift: LiftConfig = field(default_factory=LiftConfig)
     """How features are made for maps that have none."""
+    content: ContentConfig = field(default_factory=ContentConfig)
+    """Which Gaussians are registered: a map with a shell of large background Gaussians (random initialisation)
+    is registered by its content box alone; fusion keeps every Gaussian."""
     fusion: FuseConfig = field(default_factory=FuseConfig)
     """How the registered maps are merged."""
 
@@ -284,14 +288,25 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
                           f"{rounding:.3g} ({rounding / extent:.2%} of the map's extent): the map lies far from its "
                           f"origin; moved nearer it, it keeps its detail")
     training = [map_training_cameras(p) for p in paths]
+    content = [content_mask(m, cfg.content) for m in maps]
+    for p, m, (mask, info) in zip(paths, maps, content):
+        if mask is not None:
+            console.print(f"{p}: a sparse background surrounds it (its densely packed Gaussians span "
+                          f"{info['extent_ratio']:.0%} of its extent): registering the box of its smaller half alone, "
+                          f"{info['kept']:,} of {len(m):,} Gaussians")
+    regions = [m if mask is None else m.select(mask) for m, (mask, _) in zip(maps, content)]
     if cfg.coarse.route != "geometric":
-        maps = _with_features(maps, cfg, console, training)
+        lifted = _with_features(regions, cfg, console, training)
+        # Lifted features reach the Gaussians outside a content box too, for the fused map.
+        maps = [new if mask is None else m if new is old else with_features_of(m, new, mask)
+                for m, old, new, (mask, _) in zip(maps, regions, lifted, content)]
+        regions = lifted
     coarse = replace(cfg.coarse, method=cfg.method, seed=cfg.seed, device=cfg.device,
                      extract=replace(cfg.coarse.extract, queries=tuple(cfg.queries)))
     relevancy = _relevancy_fn(maps[0].encoder, cfg.queries) if cfg.queries else None
 
-    target, results = maps[0], []
-    for path, source, (cams, _) in zip(paths[1:], maps[1:], training[1:]):
+    target, results = regions[0], []
+    for path, source, (cams, _) in zip(paths[1:], regions[1:], training[1:]):
         with console.status(f"{path.name} → {paths[0].name}") as st:
             try:
                 res = register_pair(source, target, coarse, lambda stage: st.update(f"{path.name} → {paths[0].name}: {stage}"),
@@ -337,7 +352,7 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
         staging.mkdir()
         pairs = []
         with console.status("rendering before/after pictures"):
-            for k, (path, source, res) in enumerate(zip(paths[1:], maps[1:], results), start=1):
+            for k, (path, source, res) in enumerate(zip(paths[1:], regions[1:], results), start=1):
                 T_coarse = Sim3.from_dict(res.fine["T_target_source_coarse"]) if res.fine.get("refined") else None
                 pics = overlap_pictures(target, source, res.T_target_source, staging, f"pair{k}",
                                         cfg.view_width, cfg.view_height, T_coarse=T_coarse)
@@ -371,8 +386,8 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
             "fine": cfg.fine,
             "encoder": maps[0].encoder,
             "reference": str(paths[0]),
-            "inputs": [{"path": str(p), "gaussians": len(m), "lifted": m.extra.get("lifted")}
-                       for p, m in zip(paths, maps)],
+            "inputs": [{"path": str(p), "gaussians": len(m), "lifted": m.extra.get("lifted"), "content": c}
+                       for p, m, (_, c) in zip(paths, maps, content)],
             "frames": "T_target_source maps the source map's model coordinates into the target's; "
                       "T_target_source_data_frames does so between the runs' original data frames",
             "pairs": pairs,
