@@ -66,7 +66,8 @@ def content_box(gmap: GaussianMap, cfg: ContentConfig) -> tuple[Tensor, Tensor]:
     -> (lo [3], hi [3]) float64"""
     finite = gmap.finite_mask()
     size = gmap.log_scales[finite].amax(-1).float()
-    small = size <= torch.quantile(size, cfg.size_quantile)
+    sample = size if len(size) <= 1_000_000 else size[torch.randperm(len(size), generator=torch.Generator().manual_seed(0))[:1_000_000]]
+    small = size <= torch.quantile(sample, cfg.size_quantile)  # torch.quantile takes at most 16M values
     lo, hi = robust_box(gmap.means[finite][small], cfg.percentile)
     pad = cfg.margin * (hi - lo)
     return lo - pad, hi + pad
