@@ -78,6 +78,30 @@ def test_reprojection_refinement_recovers_a_known_residual_despite_outliers():
     assert (err[~bad] < 2.0).float().mean() > 0.98 and (err[bad] > 2.0).float().mean() > 0.8
 
 
+def test_reprojection_jacobian_in_closed_form_equals_forward_mode_autodiff():
+    g = torch.Generator().manual_seed(3)
+    cams = _cameras(3, 320, 240)
+    M = 50
+    p = (torch.rand(M, 3, generator=g, dtype=torch.float64) - 0.5) * 1.2
+    q = p + 0.02 * torch.randn(M, 3, generator=g, dtype=torch.float64)
+    view = torch.arange(M) % 3
+    proj = (cams.K.double() @ torch.linalg.inv(cams.c2w.double())[:, :3])[view]
+    xy_t, xy_s = (torch.rand(M, 2, generator=g, dtype=torch.float64) * 200 for _ in range(2))
+    c = q.mean(0)
+    D = F._Similarity(axis_angle_to_rotmat(torch.tensor([0.05, -0.03, 0.02], dtype=torch.float64)),
+                      torch.tensor([0.01, 0.02, -0.03], dtype=torch.float64), 1.07)
+    r, J = F.reprojection_residuals(D, c, p, q, proj, xy_t, xy_s, jacobian=True)
+
+    def updated(delta):  # the reference: residuals of the composed update, differentiated by torch.func
+        E = axis_angle_to_rotmat(delta[:3])
+        moved = F._Similarity(E @ D.R, torch.exp(delta[6]) * (E @ D.t) + delta[3:6], torch.exp(delta[6]) * D.s)
+        return F.reprojection_residuals(moved, c, p, q, proj, xy_t, xy_s)[0].reshape(-1)
+
+    reference = torch.func.jacfwd(updated)(torch.zeros(7, dtype=torch.float64))
+    assert torch.allclose(updated(torch.zeros(7, dtype=torch.float64)), r.reshape(-1))
+    assert torch.allclose(J, reference, rtol=1e-9, atol=1e-9 * float(reference.abs().max()))
+
+
 def test_flow_matches_recover_a_subpixel_shift():
     g = torch.Generator().manual_seed(1)
     base = torch.nn.functional.interpolate(torch.rand(1, 3, 24, 32, generator=g), (96, 128), mode="bicubic",

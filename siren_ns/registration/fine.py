@@ -290,10 +290,54 @@ def _solve_depth(matches, t_render, s_render, cams, keep_idx, cfg: FineConfig, e
     return D, stats
 
 
-def _project(X: Tensor, proj: Tensor) -> Tensor:
-    """X: [M, 3] world points, proj: [M, 3, 4] K [R | t] -> [M, 2] pixels."""
+def _project_with_jacobian(X: Tensor, proj: Tensor) -> tuple[Tensor, Tensor]:
+    """X: [M, 3] world points, proj: [M, 3, 4] K [R | t] -> (pixels [M, 2], d pixels / d X [M, 2, 3])."""
     x = torch.einsum("mij,mj->mi", proj[:, :, :3], X) + proj[:, :, 3]
-    return x[:, :2] / x[:, 2:3].clamp_min(1e-9)
+    z = x[:, 2:3].clamp_min(1e-9)
+    uv = x[:, :2] / z
+    J = (proj[:, :2, :3] - uv[:, :, None] * proj[:, 2:3, :3]) / z[:, :, None]
+    return uv, J
+
+
+def _skew(a: Tensor) -> Tensor:
+    """[M, 3] -> [M, 3, 3], so that _skew(a) @ b = a × b."""
+    o = torch.zeros_like(a[:, 0])
+    return torch.stack((o, -a[:, 2], a[:, 1], a[:, 2], o, -a[:, 0], -a[:, 1], a[:, 0], o), -1).reshape(-1, 3, 3)
+
+
+@dataclass
+class _Similarity:
+    """D(X) = s R (X − c) + c + t about a fixed centre c (the matches' centroid)."""
+
+    R: Tensor
+    t: Tensor
+    s: float
+
+    def updated(self, delta: Tensor, c: Tensor) -> "_Similarity":
+        """E ∘ D for the small similarity E(X) = e^σ Exp(ω) (X − c) + c + τ, delta = (ω [3], τ [3], σ)."""
+        E = axis_angle_to_rotmat(delta[:3])
+        scale = float(torch.exp(delta[6]))
+        return _Similarity(E @ self.R, scale * (E @ self.t) + delta[3:6], scale * self.s)
+
+
+def reprojection_residuals(D: _Similarity, c: Tensor, p: Tensor, q: Tensor, proj: Tensor, xy_t: Tensor, xy_s: Tensor,
+                           jacobian: bool = False) -> tuple[Tensor, Tensor | None]:
+    """Residuals π(D p) − xy_t and π(D⁻¹ q) − xy_s of each match in its pose, [M, 4], and (with `jacobian`) their
+    derivatives [4M, 7] with respect to the update (ω, τ, σ) of `_Similarity.updated` at 0."""
+    a = (p - c) @ D.R.T * D.s + D.t  # D p − c
+    b = q - c
+    fwd, back = a + c, ((b - D.t) @ D.R) / D.s + c
+    uv_f, J_f = _project_with_jacobian(fwd, proj)
+    uv_b, J_b = _project_with_jacobian(back, proj)
+    r = torch.cat((uv_f - xy_t, uv_b - xy_s), -1)
+    if not jacobian:
+        return r, None
+    eye = torch.eye(3, dtype=p.dtype).expand(len(p), 3, 3)
+    # E(D p) moves D p by ω × a + τ + σ a; D⁻¹(E⁻¹ q) moves q by −(ω × b + τ + σ b), then by R^T / s.
+    dfwd = torch.cat((-_skew(a), eye, a[:, :, None]), -1)  # [M, 3, 7]
+    dback = (D.R.T / D.s) @ torch.cat((_skew(b), -eye, -b[:, :, None]), -1)
+    J = torch.cat((J_f @ dfwd, J_b @ dback), 1)  # [M, 4, 7]
+    return r, J.reshape(-1, 7)
 
 
 def refine_reprojection(p: Tensor, q: Tensor, xy_s: Tensor, xy_t: Tensor, view: Tensor, cams: PinholeCameras,
@@ -302,61 +346,55 @@ def refine_reprojection(p: Tensor, q: Tensor, xy_s: Tensor, xy_t: Tensor, view: 
 
     p, q: [M, 3] the source and target ends of each match, lifted by their depth renders; xy_s, xy_t: [M, 2]
     their pixels; view: [M] the pose each was matched in. Residuals π(D p) − xy_t and π(D⁻¹ q) − xy_s in that
-    pose, Huber-weighted (scale `threshold` pixels), Levenberg–Marquardt from D = identity, parametrised about
-    the matches' centroid; then `reselect` times again on the matches whose errors are under `threshold` only
-    (a Huber loss still lets far outliers pull). -> (D, per-match error [M]: the larger of its two, pixels)
+    pose, Huber-weighted (scale `threshold` pixels), Levenberg–Marquardt from D = identity (updates composed on
+    the left, about the matches' centroid, with the Jacobian in closed form); then `reselect` times again on the
+    matches whose errors are under `threshold` only (a Huber loss still lets far outliers pull).
+    -> (D, per-match error [M]: the larger of its two, pixels)
     """
     # One [3, 4] projection per match: K [R | t] of the pose it was matched in.
     proj_all = (cams.K.double() @ torch.linalg.inv(cams.c2w.double())[:, :3])[view]
     c = q.mean(0)
 
-    def residuals(x: Tensor, m: tuple[Tensor, ...]) -> Tensor:
-        pm, qm, proj, xy_tm, xy_sm = m
-        R, t, s = axis_angle_to_rotmat(x[:3]), x[3:6], torch.exp(x[6])
-        fwd = (pm - c) @ R.T * s + c + t
-        back = ((qm - c - t) @ R) / s + c
-        return torch.cat((_project(fwd, proj) - xy_tm, _project(back, proj) - xy_sm), -1)  # [M, 4]
-
     def huber(r: Tensor) -> Tensor:
         n = r.reshape(-1, 2).norm(dim=-1)
         return torch.where(n <= threshold, 0.5 * n * n, threshold * (n - 0.5 * threshold)).sum()
 
-    def solve(x: Tensor, keep: Tensor) -> Tensor:
+    def solve(D: _Similarity, keep: Tensor) -> _Similarity:
         m = tuple(v[keep] for v in (p, q, proj_all, xy_t, xy_s))
-        r = residuals(x, m)
+        r, J = reprojection_residuals(D, c, *m, jacobian=True)
         cost, damping = huber(r), 1e-4
         for _ in range(iterations):
-            J = torch.func.jacfwd(lambda v: residuals(v, m).reshape(-1))(x)  # [4M, 7]
             norm = r.reshape(-1, 2).norm(dim=-1).repeat_interleave(2)
             w = torch.where(norm <= threshold, torch.ones_like(norm), threshold / norm.clamp_min(1e-12))
             A = J.T @ (w[:, None] * J)
             b = -(J.T @ (w * r.reshape(-1)))
             while damping < 1e8:  # Levenberg–Marquardt: a step is taken only if it lowers the robust cost
                 step = torch.linalg.solve(A + damping * torch.diag(A.diagonal().clamp_min(1e-12)), b)
-                r_new = residuals(x + step, m)
+                candidate = D.updated(step, c)
+                r_new, _ = reprojection_residuals(candidate, c, *m)
                 if huber(r_new) < cost:
-                    x, r, cost, damping = x + step, r_new, huber(r_new), damping / 10
+                    D, cost, damping = candidate, huber(r_new), damping / 10
+                    r, J = reprojection_residuals(D, c, *m, jacobian=True)
                     break
                 damping *= 10
             else:
                 break
             if float(step.abs().max()) < 1e-12:
                 break
-        return x
+        return D
 
-    def errors(x: Tensor) -> Tensor:
-        r = residuals(x, (p, q, proj_all, xy_t, xy_s)).detach()
+    def errors(D: _Similarity) -> Tensor:
+        r, _ = reprojection_residuals(D, c, p, q, proj_all, xy_t, xy_s)
         return torch.maximum(r[:, :2].norm(dim=-1), r[:, 2:].norm(dim=-1))
 
-    x = solve(torch.zeros(7, dtype=torch.float64), torch.ones(len(p), dtype=torch.bool))
+    D = solve(_Similarity(torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64), 1.0),
+              torch.ones(len(p), dtype=torch.bool))
     for _ in range(reselect):
-        keep = errors(x) < threshold
+        keep = errors(D) < threshold
         if int(keep.sum()) < 3:
             break
-        x = solve(x, keep)
-    R, t, s = axis_angle_to_rotmat(x[:3]).detach(), x[3:6].detach(), float(torch.exp(x[6]))
-    # D(X) = s R (X − c) + c + t
-    return Sim3(s, R, c + t - s * (R @ c)), errors(x)
+        D = solve(D, keep)
+    return Sim3(D.s, D.R, c + D.t - D.s * (D.R @ c)), errors(D)
 
 
 def _blur(img: Tensor, sigma: float) -> Tensor:
