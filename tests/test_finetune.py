@@ -319,3 +319,21 @@ def test_submaps_with_training_cameras_are_rendered_at_and_near_them():
         assert float(d[k]) > 0  # the copy did move
     planned = plan_submap_views(gmap, dataclasses.replace(cfg, at_training_cameras=False), seed=0, training=training)
     torch.testing.assert_close(planned.c2w, plan_submap_views(gmap, cfg, seed=0).c2w)
+
+
+def test_views_of_a_submap_in_a_background_shell_are_planned_around_its_scene():
+    from siren_ns.bench.synthetic import SceneConfig, make_scene, with_background_shell
+    from siren_ns.registration.content import ContentConfig
+
+    scene = make_scene(SceneConfig(n_gaussians=4_000))
+    shelled = with_background_shell(scene, len(scene))
+    lo, hi = scene.robust_box()
+    centre, diag = (lo + hi) / 2, float((hi - lo).norm())
+    cfg = ViewPlanConfig(orbit=8, random=0)
+
+    def mean_distance(gmap, c):
+        return float((plan_submap_views(gmap, c).c2w[:, :3, 3].double() - centre).norm(dim=-1).mean()) / diag
+
+    alone = mean_distance(scene, cfg)
+    assert abs(mean_distance(shelled, cfg) - alone) < 0.2 * alone  # the content box: the smaller half's
+    assert mean_distance(shelled, dataclasses.replace(cfg, content=ContentConfig(enabled=False))) > 2 * alone

@@ -4,13 +4,14 @@ the submap is reliable), else orbits (rings) plus random views."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.axis_angle import axis_angle_to_rotmat
 from siren_ns.render.cameras import PinholeCameras, intrinsics, look_at
+from siren_ns.registration.content import ContentConfig, content_mask
 from siren_ns.render.view_planning import cameras_resampled, plan_views, principal_frame, spread_cameras
 
 
@@ -48,6 +49,9 @@ class ViewPlanConfig:
     """Range of the random views' distances from the Gaussian they look at, as fractions of that diagonal."""
     max_elevation_deg: float = 60.0
     """Random views lie within this angle of the submap's principal horizontal plane."""
+    content: ContentConfig = field(default_factory=ContentConfig)
+    """Views are planned around a submap's content box where a sparse background shell surrounds it (as
+    `ns-siren-register` registers it), so that they see the scene, not the shell, at the planned distances."""
 
     def per_submap(self) -> int:
         return self.orbit + self.inside + self.random
@@ -105,9 +109,13 @@ def training_camera_views(training, n: int, width: int, height: int, diag: float
 
 
 def plan_submap_views(gmap: GaussianMap, cfg: ViewPlanConfig, seed: int = 0, training=None) -> PinholeCameras:
-    """In the map's own frame, cfg.per_submap() cameras: with `training` (the map's `TrainingCameras`, or None)
-    and `cfg.at_training_cameras`, `training_camera_views`; else the orbit and inside views of `plan_views`
-    (oriented, so that submaps of one place are seen the same way up), then `cfg.random` random views."""
+    """In the map's own frame (around its content box: `cfg.content`), cfg.per_submap() cameras: with `training`
+    (the map's `TrainingCameras`, or None) and `cfg.at_training_cameras`, `training_camera_views`; else the orbit
+    and inside views of `plan_views` (oriented, so that submaps of one place are seen the same way up), then
+    `cfg.random` random views."""
+    mask, _ = content_mask(gmap, cfg.content)
+    if mask is not None:
+        gmap = gmap.select(mask)
     if training is not None and cfg.at_training_cameras and cfg.per_submap() > 0:
         _, _, lo, hi = principal_frame(gmap.means)
         return training_camera_views(training, cfg.per_submap(), cfg.width, cfg.height, float((hi - lo).norm()),
