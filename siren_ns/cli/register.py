@@ -96,8 +96,8 @@ class RegisterConfig:
     lift: LiftConfig = field(default_factory=LiftConfig)
     """How features are made for maps that have none."""
     content: ContentConfig = field(default_factory=ContentConfig)
-    """Which Gaussians are registered: a map with a shell of large background Gaussians (random initialisation)
-    is registered by its content box alone; fusion keeps every Gaussian."""
+    """Which Gaussians are registered: a map in a sparse shell of background Gaussians (random initialisation) is
+    registered by its content box alone; fusion keeps every Gaussian."""
     fusion: FuseConfig = field(default_factory=FuseConfig)
     """How the registered maps are merged."""
 
