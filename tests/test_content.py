@@ -27,9 +27,11 @@ def test_maps_without_a_shell_and_cropped_maps_are_registered_whole():
     scene = _scene()
     mask, info = content_mask(scene, ContentConfig())
     assert mask is None and not info["cropped"] and info["extent_ratio"] > 0.9
-    # the generated map nearest the bar (hard suite, seed 1: objects packed more densely than its floor)
-    mask, info = content_mask(make_registration_pair(SUITES["hard"](1)).target, ContentConfig())
-    assert mask is None and info["extent_ratio"] > 0.8
+    # the generated pair nearest the bar (hard suite seed 5 of seeds 0–9: 0.86 and 0.89)
+    pair = make_registration_pair(SUITES["hard"](5))
+    for m in (pair.source, pair.target):
+        mask, info = content_mask(m, ContentConfig())
+        assert mask is None and info["extent_ratio"] > 0.8
     shelled = with_background_shell(scene, len(scene))
     inside, _ = content_mask(shelled, ContentConfig())
     again, info = content_mask(shelled.select(inside), ContentConfig())

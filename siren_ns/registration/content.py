@@ -37,7 +37,7 @@ class ContentConfig:
     max_extent_ratio: float = 0.7
     """Crop only when the box of the densely packed Gaussians, enlarged by a tenth on each side, is under this
     fraction of the map's robust box across (nerfstudio's stock splatfacto trained on a GPU, fox capture: 0.54
-    and 0.57; generated easy and hard suites, seeds 0–3: 0.88–1.13; semantic-splatfacto runs from triangulated
+    and 0.57; generated easy and hard suites, seeds 0–9: 0.86–1.13; semantic-splatfacto runs from triangulated
     points: 1.08; the stock maps cropped to their content: 0.74)."""
     max_points: int = 200_000
     """The packing is measured on a seeded subset of at most this many Gaussians (bounds the time)."""
