@@ -22,7 +22,7 @@ from siren_ns.registration.match import MatchConfig, fpfh_descriptors, match
 from siren_ns.registration.polish import PolishConfig, polish_icp
 from siren_ns.registration.ransac import RansacConfig, ransac_sim3, support
 from siren_ns.registration.similarity import TopK, mutual_top_k, normalise_features
-from siren_ns.registration.verify import VerifyConfig, depth_agreement
+from siren_ns.registration.verify import VerifyConfig, depth_agreement, free_space_violations
 
 if TYPE_CHECKING:
     from siren_ns.registration.fine import FineConfig
@@ -303,6 +303,12 @@ def _depth_verdict(source, target, T, ext_t, inlier_points, cfg: CoarseConfig, s
     if da.agreement < cfg.verify.min_agreement:
         return False, (f"rendered from the same {da.views} views of the overlap, only {da.agreement:.0%} of the "
                        f"pixels both maps draw agree in depth (at least {cfg.verify.min_agreement:.0%} needed)")
+    fs = free_space_violations(source, target, T, cfg.verify, ext_t, cfg.device)
+    stats.update(free_space_violations=fs)
+    if fs > cfg.verify.max_free_space:
+        return False, (f"the overlap agrees in depth ({da.agreement:.0%}), but {fs:.0%} of one map's Gaussians stand "
+                       f"in space the other saw empty (at most {cfg.verify.max_free_space:.0%} allowed): the map is "
+                       f"turned or slid onto the other")
     return True, f"{da.agreement:.0%} of the pixels both maps draw agree in depth"
 
 
@@ -420,7 +426,8 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
         inl = _support_stats(pairs, c.T_target_source, ext_t, cfg, st)
         _depth_verdict(source, target, c.T_target_source, ext_t, pairs.q[inl], cfg, st)
         c.agreement, c.pixels, c.thickness = st["depth_agreement"], st["depth_pixels"], st["inlier_thickness"]
-        checked[i] = {k: v for k, v in st.items() if k.startswith("depth_") or k == "inlier_thickness"}
+        checked[i] = {k: v for k, v in st.items()
+                      if k.startswith("depth_") or k in ("inlier_thickness", "free_space_violations")}
     v = decide([c for c, _ in cands], same, best.trusted, cfg.verify.min_thickness, cfg.verify.min_pixels,
                cfg.contest)
     won, pairs = cands[v.winner]
@@ -438,7 +445,16 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
         stats.update(checked.get(v.winner, {}))  # a runner-up's, or a route's refused before its depth check
         counts = dict(results[won.route].counts, inlier_pairs=int(inl.sum()))
     stats["contest"], stats["contest_winner"] = summary, won.label
-    return RouteResult(won.route, won.T_target_source, v.trusted, v.reason, counts, stats, best.seconds), True
+    trusted, reason = v.trusted, v.reason
+    if trusted:  # depth agreement won the contest; the winner must not stand in space the other map saw empty
+        fs = stats.get("free_space_violations")
+        if fs is None:
+            fs = stats["free_space_violations"] = free_space_violations(source, target, won.T_target_source,
+                                                                        cfg.verify, ext_t, cfg.device)
+        if fs > cfg.verify.max_free_space:
+            trusted, reason = False, (f"{reason}; but {fs:.0%} of one map's Gaussians stand in space the other saw "
+                                      f"empty (at most {cfg.verify.max_free_space:.0%} allowed)")
+    return RouteResult(won.route, won.T_target_source, trusted, reason, counts, stats, best.seconds), True
 
 
 def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,

@@ -18,7 +18,8 @@ from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.render import render_map
 from siren_ns.render.cameras import PinholeCameras, intrinsics, ring_cameras, surface_points
-from siren_ns.render.view_planning import principal_frame
+from siren_ns.render.view_planning import plan_views, principal_frame
+from siren_ns.render.visibility import depth_buffers, project_into
 
 
 @dataclass
@@ -60,6 +61,21 @@ class VerifyConfig:
     0.0008 (a disjoint pair slid along its floor), 0.026–0.029 (a hard-suite plain pair turned 180° about its
     floor's normal, depth agreement 0.80–0.84) and 0.014–0.017 (a fox map against the other's mirror image: its
     support lies on the scene's plane of symmetry; depth agreement 0.46–0.54)."""
+    max_free_space: float = 0.11
+    """...and at most this fraction of either map's opaque centres (the other's moved by T) may stand in front of
+    the other's rendered surface, by more than `free_space_tolerance`, in views planned around that other map:
+    space it saw empty (`free_space_violations`). A map turned or slid onto the other does that; the overlap's
+    own depth check, which looks only where the agreeing correspondences are, does not see it. Measured
+    (2026-12-22): correct results 0.004–0.006 (easy suite), 0.022–0.037 (hard), 0.022 (held-out fox pair),
+    0.076 (stock splatfacto GPU pair, content box); disjoint plain pairs turned 180° onto each other and trusted
+    without it 0.14–0.18."""
+    free_space_views: int = 16
+    """Views planned around each map for that check."""
+    free_space_size: int = 128
+    """Their width in pixels (height three quarters of it)."""
+    free_space_tolerance: float = 0.02
+    """A centre violates free space when it is nearer the camera than the surface by more than this fraction of
+    the target's robust extent."""
     min_agreement: float = 0.3
     """A result is trusted only if at least this fraction of the pixels drawn by both maps agree in depth.
     Measured (scripts/calibrate_trust.py): correct results 0.43 on the real fox pair (maps trained 400 CPU
@@ -196,3 +212,37 @@ def depth_agreement(source: GaussianMap, target: GaussianMap, T_target_source: S
     return DepthAgreement(float((diff < tol).sum()) / n if n else float("nan"), n,
                           n / max(int(either.sum()), 1), thickness,
                           float(diff.median()) / target_extent if n else float("nan"), len(cams))
+
+
+def _in_front(seer: GaussianMap, points: Tensor, cfg: VerifyConfig, tolerance: float, device) -> tuple[int, int]:
+    """Of `points` [P, 3] projecting where `seer` draws in views planned around it: (how many stand in front of
+    its surface by more than `tolerance`, how many projected there), summed over the views."""
+    W = cfg.free_space_size
+    H = max(1, round(0.75 * W))
+    cams = plan_views(seer, cfg.free_space_views, 0, W, H, oriented=True)
+    buffers = depth_buffers(seer, cams.c2w, cams.K, torch.tensor([[W, H]] * len(cams.c2w)), W, cfg.min_alpha, device)
+    front = counted = 0
+    for i, d in enumerate(buffers.depth):
+        uv, z, inside = project_into(points, buffers.c2w[i], buffers.K[i], d.shape[1], d.shape[0])
+        surface = d[uv[inside, 1].long(), uv[inside, 0].long()].double()
+        drawn = torch.isfinite(surface)
+        counted += int(drawn.sum())
+        front += int(((z[inside] < surface - tolerance) & drawn).sum())
+    return front, counted
+
+
+def free_space_violations(source: GaussianMap, target: GaussianMap, T_target_source: Sim3, cfg: VerifyConfig,
+                          target_extent: float, device: str = "cpu") -> float:
+    """The larger of the two fractions: the moved source's opaque centres in front of the target's surface in
+    views planned around the target, and the target's in front of the moved source's in views planned around
+    it (nan when no centre projects where the other draws)."""
+    opaque = lambda m: m.select(m.opacities >= cfg.min_opacity).without_features()  # noqa: E731
+    tgt, moved = opaque(target), opaque(source.transformed(T_target_source))
+    if len(tgt) < 10 or len(moved) < 10:
+        return float("nan")
+    tol = cfg.free_space_tolerance * target_extent
+    fractions = []
+    for seer, other in ((tgt, moved), (moved, tgt)):
+        front, counted = _in_front(seer, other.means.double().cpu(), cfg, tol, device)
+        fractions.append(front / counted if counted else float("nan"))
+    return max(fractions) if all(f == f for f in fractions) else float("nan")
