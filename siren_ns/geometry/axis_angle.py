@@ -6,11 +6,16 @@ import torch
 from torch import Tensor
 
 
+def skew(w: Tensor) -> Tensor:
+    """[..., 3] -> [..., 3, 3], so that skew(a) @ b = a × b."""
+    zero = torch.zeros_like(w[..., 0])
+    return torch.stack((zero, -w[..., 2], w[..., 1], w[..., 2], zero, -w[..., 0], -w[..., 1], w[..., 0], zero),
+                       -1).reshape(*w.shape[:-1], 3, 3)
+
+
 def axis_angle_to_rotmat(w: Tensor) -> Tensor:
     """Rodrigues' formula, differentiable at 0 (forward- and reverse-mode): w [..., 3] -> [..., 3, 3]."""
-    zero = torch.zeros_like(w[..., 0])
-    K = torch.stack((zero, -w[..., 2], w[..., 1], w[..., 2], zero, -w[..., 0], -w[..., 1], w[..., 0], zero),
-                    -1).reshape(*w.shape[:-1], 3, 3)
+    K = skew(w)
     theta2 = (w * w).sum(-1)[..., None, None]
     small = theta2 < 1e-12
     theta = torch.sqrt(torch.where(small, torch.ones_like(theta2), theta2))

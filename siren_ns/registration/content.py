@@ -92,13 +92,10 @@ def content_mask(gmap: GaussianMap, cfg: ContentConfig) -> tuple[Optional[Tensor
 def with_features_of(whole: GaussianMap, content: GaussianMap, mask: Tensor) -> GaussianMap:
     """`whole` with the features of its content subset `content` (= whole.select(mask), features lifted since);
     each Gaussian outside takes its nearest content Gaussian's feature, as lifting does for Gaussians no view saw."""
-    from scipy.spatial import cKDTree
+    from siren_ns.registration.lift import fill_from_nearest
 
-    feats = torch.empty((len(whole), content.features.shape[1]), dtype=content.features.dtype)
     mask = mask.cpu()
+    feats = torch.zeros((len(whole), content.features.shape[1]), dtype=content.features.dtype)
     feats[mask] = content.features.cpu()
-    if (~mask).any():
-        outside = whole.means.cpu()[~mask].double().numpy()
-        _, j = cKDTree(content.means.double().cpu().numpy()).query(outside, k=1)
-        feats[~mask] = content.features.cpu()[torch.from_numpy(j)]
+    feats = fill_from_nearest(whole.means, feats, mask)
     return replace(whole, features=feats.to(whole.device), encoder=content.encoder, extra=content.extra)

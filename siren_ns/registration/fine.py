@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from siren_ns.gaussians import GaussianMap
-from siren_ns.geometry.axis_angle import axis_angle_to_rotmat
+from siren_ns.geometry.axis_angle import axis_angle_to_rotmat, skew
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration.local_features import (LocalFeatureConfig, extract, flow_matches, match_keypoints,
                                                    mutual_ratio_matches)
@@ -299,12 +299,6 @@ def _project_with_jacobian(X: Tensor, proj: Tensor) -> tuple[Tensor, Tensor]:
     return uv, J
 
 
-def _skew(a: Tensor) -> Tensor:
-    """[M, 3] -> [M, 3, 3], so that _skew(a) @ b = a × b."""
-    o = torch.zeros_like(a[:, 0])
-    return torch.stack((o, -a[:, 2], a[:, 1], a[:, 2], o, -a[:, 0], -a[:, 1], a[:, 0], o), -1).reshape(-1, 3, 3)
-
-
 @dataclass
 class _Similarity:
     """D(X) = s R (X − c) + c + t about a fixed centre c (the matches' centroid)."""
@@ -334,8 +328,8 @@ def reprojection_residuals(D: _Similarity, c: Tensor, p: Tensor, q: Tensor, proj
         return r, None
     eye = torch.eye(3, dtype=p.dtype).expand(len(p), 3, 3)
     # E(D p) moves D p by ω × a + τ + σ a; D⁻¹(E⁻¹ q) moves q by −(ω × b + τ + σ b), then by R^T / s.
-    dfwd = torch.cat((-_skew(a), eye, a[:, :, None]), -1)  # [M, 3, 7]
-    dback = (D.R.T / D.s) @ torch.cat((_skew(b), -eye, -b[:, :, None]), -1)
+    dfwd = torch.cat((-skew(a), eye, a[:, :, None]), -1)  # [M, 3, 7]
+    dback = (D.R.T / D.s) @ torch.cat((skew(b), -eye, -b[:, :, None]), -1)
     J = torch.cat((J_f @ dfwd, J_b @ dback), 1)  # [M, 4, 7]
     return r, J.reshape(-1, 7)
 

@@ -289,14 +289,22 @@ def features_from_sums(means: Tensor, sums: Tensor, weights: Tensor, min_weight:
     seen = weights >= min_weight
     if not seen.any():
         raise ValueError("no Gaussian was visible in any planned view")
-    feats = sums / weights.clamp_min(1e-12)[:, None]
-    if not seen.all():
-        from scipy.spatial import cKDTree
-
-        m = means.detach().double().cpu()
-        _, j = cKDTree(m[seen.cpu()].numpy()).query(m[~seen.cpu()].numpy(), k=1)
-        feats[~seen] = feats[seen][torch.from_numpy(j).to(feats.device)]
+    feats = fill_from_nearest(means, sums / weights.clamp_min(1e-12)[:, None], seen)
     return torch.nn.functional.normalize(feats, dim=-1), seen
+
+
+def fill_from_nearest(means: Tensor, values: Tensor, known: Tensor) -> Tensor:
+    """`values` [N, D] with each row where `known` [N] is False replaced by that of the nearest known Gaussian
+    (means [N, 3]); `known` must have a True."""
+    if known.all():
+        return values
+    from scipy.spatial import cKDTree
+
+    m, known = means.detach().double().cpu(), known.cpu()
+    _, j = cKDTree(m[known].numpy()).query(m[~known].numpy(), k=1)
+    values = values.clone()
+    values[~known.to(values.device)] = values[known.to(values.device)][torch.from_numpy(j).to(values.device)]
+    return values
 
 
 def lift_features(gmap: GaussianMap, cfg: LiftConfig, progress: Callable[[int, int], None] = lambda i, n: None,
