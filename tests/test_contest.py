@@ -74,3 +74,16 @@ def test_describe_names_each_candidate_and_why_it_did_not_compete():
     ])
     assert "geometric 87%, the result" in line and "semantic 65%, 180° from the result" in line
     assert "82% (out:" in line and "not checked (one pose with geometric)" in line
+
+
+def test_a_rival_standing_in_seen_empty_space_neither_wins_nor_casts_doubt():
+    cands = [Candidate("semantic", "semantic", _yaw(0), 0.43, 4000, 0.1, incumbent=True, free_space=0.05),
+             Candidate("geometric runner-up", "geometric", _yaw(71), 0.46, 4000, 0.1, free_space=0.30)]
+    same = [[same_pose(a.T_target_source, b.T_target_source, CENTRE, 1.0, 20.0, CFG) for b in cands] for a in cands]
+    assert not decide(cands, same, True, 0.05, 200, CFG).trusted  # without the free-space bar: refused
+    v = decide(cands, same, True, 0.05, 200, CFG, max_free_space=0.11)
+    assert v.winner == 0 and v.trusted and v.reason is None
+    # nor can such a candidate win over a refusal, however well it draws
+    cands[1].agreement = 0.95
+    v = decide(cands, same, False, 0.05, 200, CFG, max_free_space=0.11)
+    assert v.winner == 0 and not v.trusted

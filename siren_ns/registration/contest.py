@@ -56,10 +56,13 @@ class Candidate:
     """The result the routes' own trust decisions picked."""
     same_as: str | None = None
     """Not checked: one pose with this candidate, which was."""
+    free_space: float = math.nan
+    """Free-space violations (`verify.free_space_violations`; nan: not measured)."""
 
     def summary(self) -> dict:
         return {"label": self.label, "depth_agreement": self.agreement, "depth_pixels": self.pixels,
-                "inlier_thickness": self.thickness, "same_pose_as": self.same_as}
+                "inlier_thickness": self.thickness, "same_pose_as": self.same_as,
+                "free_space_violations": self.free_space}
 
 
 @dataclass
@@ -78,15 +81,19 @@ def same_pose(A: Sim3, B: Sim3, centre: torch.Tensor, target_extent: float, dist
     return rotation_error_deg(A.R, B.R) < distinct_deg and shift < cfg.same_shift * target_extent
 
 
-def valid(c: Candidate, min_thickness: float, min_pixels: int) -> bool:
-    return math.isfinite(c.agreement) and c.pixels >= min_pixels and c.thickness >= min_thickness
+def valid(c: Candidate, min_thickness: float, min_pixels: int, max_free_space: float = math.inf) -> bool:
+    """Whether a candidate competes: its depth agreement was measured on enough pixels of a support that is not
+    flat, and its Gaussians do not stand in space the other map saw empty (a transform that does cannot be
+    right, however well the depths it draws agree, nor cast doubt on one that does not)."""
+    return (math.isfinite(c.agreement) and c.pixels >= min_pixels and c.thickness >= min_thickness
+            and not c.free_space > max_free_space)
 
 
 def decide(cands: list[Candidate], same: list[list[bool]], incumbent_trusted: bool, min_thickness: float,
-           min_pixels: int, cfg: ContestConfig) -> ContestVerdict:
+           min_pixels: int, cfg: ContestConfig, max_free_space: float = math.inf) -> ContestVerdict:
     """same[i][j]: candidates i and j are one pose. Exactly one candidate is the incumbent."""
     inc = next(i for i, c in enumerate(cands) if c.incumbent)
-    ok = [i for i, c in enumerate(cands) if valid(c, min_thickness, min_pixels)]
+    ok = [i for i, c in enumerate(cands) if valid(c, min_thickness, min_pixels, max_free_space)]
     if not ok:
         return ContestVerdict(inc, incumbent_trusted, None)
     best = max(ok, key=lambda i: cands[i].agreement)
@@ -125,7 +132,9 @@ def describe(summary: list[dict]) -> str:
         fig = f"{agr:.0%}" if math.isfinite(agr) else (
             f"not checked (one pose with {c['same_pose_as']})" if c.get("same_pose_as") else "not checkable")
         if math.isfinite(agr) and not c["competes"]:
-            fig += " (out: its support is flat or too little is drawn)"
+            fs = c.get("free_space_violations", math.nan)
+            fig += (f" (out: {fs:.0%} of its Gaussians in space seen empty)" if fs == fs and c.get("free_space_out")
+                    else " (out: its support is flat or too little is drawn)")
         turn = c["rotation_from_result_deg"]
         parts.append(f"{c['label']} {fig}" + (", the result" if turn < 1e-6 else f", {turn:.0f}° from the result"))
     return "candidates' depth agreement: " + "; ".join(parts)

@@ -289,7 +289,9 @@ def _support_verdict(stats: dict, cfg: CoarseConfig) -> tuple[bool, str]:
     return True, SUPPORT_OK
 
 
-def _depth_verdict(source, target, T, ext_t, inlier_points, cfg: CoarseConfig, stats: dict) -> tuple[bool, str]:
+def _depth_verdict(source, target, T, ext_t, inlier_points, cfg: CoarseConfig, stats: dict,
+                   seen: dict | None = None) -> tuple[bool, str]:
+    """seen: `verify.free_space_violations`'s per-registration renders of each map."""
     da = depth_agreement(source, target, T, inlier_points, cfg.verify, ext_t, cfg.device)
     stats.update(depth_agreement=da.agreement, depth_pixels=da.pixels, depth_shared_coverage=da.shared_coverage,
                  depth_median_difference=da.median_difference, depth_views=da.views, inlier_thickness=da.thickness)
@@ -303,7 +305,7 @@ def _depth_verdict(source, target, T, ext_t, inlier_points, cfg: CoarseConfig, s
     if da.agreement < cfg.verify.min_agreement:
         return False, (f"rendered from the same {da.views} views of the overlap, only {da.agreement:.0%} of the "
                        f"pixels both maps draw agree in depth (at least {cfg.verify.min_agreement:.0%} needed)")
-    fs = free_space_violations(source, target, T, cfg.verify, ext_t, cfg.device)
+    fs = free_space_violations(source, target, T, cfg.verify, ext_t, cfg.device, seen)
     stats.update(free_space_violations=fs)
     if fs > cfg.verify.max_free_space:
         return False, (f"the overlap agrees in depth ({da.agreement:.0%}), but {fs:.0%} of one map's Gaussians stand "
@@ -323,7 +325,8 @@ def _support_stats(pairs: _Correspondences, T: Sim3, ext_t: float, cfg: CoarseCo
 
 
 def _verdict(pairs: _Correspondences, source, target, T: Sim3, cfg: CoarseConfig, stats: dict,
-             progress: Callable[[], None], check_support: bool = True) -> tuple[bool, str, Tensor]:
+             progress: Callable[[], None], check_support: bool = True, seen: dict | None = None
+             ) -> tuple[bool, str, Tensor]:
     """The trust decision on T with a route's correspondences: support (unless `check_support` is off: a
     contest's winner is trusted on depth), then depth agreement; the figures go into `stats`. progress() is
     called before the depth renders. -> (trusted, reason, inlier mask [E])"""
@@ -332,7 +335,7 @@ def _verdict(pairs: _Correspondences, source, target, T: Sim3, cfg: CoarseConfig
     trusted, reason = _support_verdict(stats, cfg) if check_support else (True, "")
     if cfg.verify.enabled and trusted:
         progress()
-        trusted, why = _depth_verdict(source, target, T, ext_t, pairs.q[inl], cfg, stats)
+        trusted, why = _depth_verdict(source, target, T, ext_t, pairs.q[inl], cfg, stats, seen)
         reason = f"{reason} and {why}" if trusted and check_support else why
     return trusted, reason, inl
 
@@ -344,7 +347,7 @@ def _polish(source, target, cand_s, cand_t, T: Sim3, ext_t: float, cfg: CoarseCo
     return polish_icp(on(source.means[cand_s]), on(target.means[cand_t]), T, ext_t, cfg.polish, on(fs), on(ft))
 
 
-def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, progress) -> RouteResult:
+def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, progress, seen=None) -> RouteResult:
     t0 = time.perf_counter()
     ext_s, ext_t = source.robust_extent(), target.robust_extent()
     counts = dict(pairs.counts)
@@ -365,7 +368,8 @@ def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, prog
         stats.update(polish_accepted=pr.accepted, cost_before_polish=pr.score_before,
                      cost_after_polish=pr.score_after)
     trusted, reason, inl = _verdict(pairs, source, target, T, cfg, stats,
-                                    lambda: progress(f"{name} route: rendering both maps to check depth agreement"))
+                                    lambda: progress(f"{name} route: rendering both maps to check depth agreement"),
+                                    seen=seen)
     counts["inlier_pairs"] = int(inl.sum())
     return RouteResult(name, T, trusted, reason, counts, stats, time.perf_counter() - t0, runner_up)
 
@@ -390,7 +394,7 @@ def _best(results: dict[str, RouteResult]) -> RouteResult:
 
 
 def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str, _Correspondences], source,
-             target, cand_s, cand_t, cfg: CoarseConfig, progress) -> tuple[RouteResult, bool]:
+             target, cand_s, cand_t, cfg: CoarseConfig, progress, seen=None) -> tuple[RouteResult, bool]:
     """Every route's result and competitive runner-up compete on depth agreement when they are distinct poses
     (`contest.decide`). -> (the result, whether the contest decided its trust)"""
     ext_t = target.robust_extent()
@@ -405,14 +409,15 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
     for r in routes:
         st = r.support
         cands.append((Candidate(r.route, r.route, r.T_target_source, st.get("depth_agreement", math.nan),
-                                int(st.get("depth_pixels", 0)), st.get("inlier_thickness", math.nan), r is best),
-                      sets[r.route]))
+                                int(st.get("depth_pixels", 0)), st.get("inlier_thickness", math.nan), r is best,
+                                free_space=st.get("free_space_violations", math.nan)), sets[r.route]))
         if r.runner_up is not None:  # polished like the route's result, before poses are compared
             T = r.runner_up if not cfg.polish.enabled else _polish(
                 source, target, cand_s, cand_t, r.runner_up, ext_t, cfg).T_target_source
             cands.append((Candidate(f"{r.route} runner-up", r.route, T, math.nan, 0, math.nan), sets[r.route]))
     same = [[one_pose(a.T_target_source, b.T_target_source) for b, _ in cands] for a, _ in cands]
-    competes = lambda c: valid(c, cfg.verify.min_thickness, cfg.verify.min_pixels)  # noqa: E731
+    max_fs = cfg.verify.max_free_space
+    competes = lambda c: valid(c, cfg.verify.min_thickness, cfg.verify.min_pixels, max_fs)  # noqa: E731
     checked: dict[int, dict] = {}  # the depth figures of the candidates checked here
     for i, (c, pairs) in enumerate(cands):
         if not math.isnan(c.agreement):
@@ -424,14 +429,21 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
             continue
         st: dict = {}
         inl = _support_stats(pairs, c.T_target_source, ext_t, cfg, st)
-        _depth_verdict(source, target, c.T_target_source, ext_t, pairs.q[inl], cfg, st)
+        _depth_verdict(source, target, c.T_target_source, ext_t, pairs.q[inl], cfg, st, seen)
         c.agreement, c.pixels, c.thickness = st["depth_agreement"], st["depth_pixels"], st["inlier_thickness"]
+        c.free_space = st.get("free_space_violations", math.nan)
         checked[i] = {k: v for k, v in st.items()
                       if k.startswith("depth_") or k in ("inlier_thickness", "free_space_violations")}
+    # A candidate that would compete on depth must also keep out of the space the other map saw empty.
+    for i, (c, _) in enumerate(cands):
+        if math.isnan(c.free_space) and valid(c, cfg.verify.min_thickness, cfg.verify.min_pixels):
+            c.free_space = free_space_violations(source, target, c.T_target_source, cfg.verify, ext_t, cfg.device,
+                                                 seen)
+            checked.setdefault(i, {})["free_space_violations"] = c.free_space
     v = decide([c for c, _ in cands], same, best.trusted, cfg.verify.min_thickness, cfg.verify.min_pixels,
-               cfg.contest)
+               cfg.contest, max_fs)
     won, pairs = cands[v.winner]
-    summary = [{**c.summary(), "competes": competes(c),
+    summary = [{**c.summary(), "competes": competes(c), "free_space_out": c.free_space > max_fs,
                 "rotation_from_result_deg": rotation_error_deg(c.T_target_source.R, won.T_target_source.R)}
                for c, _ in cands]
     if v.reason is None:
@@ -447,10 +459,10 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
     stats["contest"], stats["contest_winner"] = summary, won.label
     trusted, reason = v.trusted, v.reason
     if trusted:  # depth agreement won the contest; the winner must not stand in space the other map saw empty
-        fs = stats.get("free_space_violations")
-        if fs is None:
-            fs = stats["free_space_violations"] = free_space_violations(source, target, won.T_target_source,
-                                                                        cfg.verify, ext_t, cfg.device)
+        fs = won.free_space
+        if math.isnan(fs):
+            fs = free_space_violations(source, target, won.T_target_source, cfg.verify, ext_t, cfg.device, seen)
+        stats["free_space_violations"] = fs
         if fs > cfg.verify.max_free_space:
             trusted, reason = False, (f"{reason}; but {fs:.0%} of one map's Gaussians stand in space the other saw "
                                       f"empty (at most {cfg.verify.max_free_space:.0%} allowed)")
@@ -496,6 +508,7 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
                 f"size filters (at least {MIN_GAUSSIANS} needed; is the map trained?)")
 
     sets: dict[str, _Correspondences] = {}
+    seen: dict = {}  # each map's free-space renders, for every transform checked below
     fs = ft = None
     geometric_rule = "geometric: FPFH of the voxel-thinned centres, automatic selection"
     rule = geometric_rule
@@ -516,13 +529,13 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
         seconds["geometric_match"] = time.perf_counter() - t1
     results = {}
     for name, pairs in sets.items():
-        results[name] = _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, progress)
+        results[name] = _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, progress, seen)
         seconds[name] = results[name].seconds
     if len(sets) == 2 and not any(r.trusted for r in results.values()):
         # Neither route alone is trusted: pooled, their correspondences may be.
         sets["union"] = _union(sets["semantic"], sets["geometric"])
         results["union"] = _run_route("union", sets["union"], source, target, cand_s, cand_t, fs, ft, cfg, g,
-                                      progress)
+                                      progress, seen)
         seconds["union"] = results["union"].seconds
     if semantic_error:
         results["semantic"] = RouteResult("semantic", None, False, semantic_error)
@@ -532,7 +545,7 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
     by_contest = False
     if cfg.contest.enabled and cfg.verify.enabled:
         t1 = time.perf_counter()
-        best, by_contest = _contest(best, results, sets, source, target, cand_s, cand_t, cfg, progress)
+        best, by_contest = _contest(best, results, sets, source, target, cand_s, cand_t, cfg, progress, seen)
         seconds["contest"] = time.perf_counter() - t1
     T, trusted, reason, support = best.T_target_source, best.trusted, best.reason, best.support
     fine_info: dict = {}
@@ -551,7 +564,8 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
             T = fr.T_target_source
             support = dict(support)
             ok, why, _ = _verdict(sets[best.route], source, target, T, cfg, support, lambda: progress(
-                "rendering both maps to check depth agreement of the refined transform"), check_support=not by_contest)
+                "rendering both maps to check depth agreement of the refined transform"), check_support=not by_contest,
+                seen=seen)
             if not by_contest:
                 trusted, reason = ok, why
             elif trusted:  # the contest's winner, refined, must still pass the depth check
@@ -563,7 +577,7 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
               and cfg.confirmed_min_coverage_fraction < cfg.min_coverage_fraction):
             local, support = replace(cfg, min_coverage_fraction=cfg.confirmed_min_coverage_fraction), dict(support)
             ok, why, _ = _verdict(sets[best.route], source, target, T, local, support, lambda: progress(
-                "the fine stage confirms a result with local support: checking its depth agreement"))
+                "the fine stage confirms a result with local support: checking its depth agreement"), seen=seen)
             if ok:
                 trusted, fine_info["vouched_for_local_support"] = True, True
                 reason = (

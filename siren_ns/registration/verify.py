@@ -19,7 +19,7 @@ from siren_ns.geometry.sim3 import Sim3
 from siren_ns.render import render_map
 from siren_ns.render.cameras import PinholeCameras, intrinsics, ring_cameras, surface_points
 from siren_ns.render.view_planning import plan_views, principal_frame
-from siren_ns.render.visibility import depth_buffers, project_into
+from siren_ns.render.visibility import DepthBuffers, depth_buffers, project_into
 
 
 @dataclass
@@ -214,13 +214,31 @@ def depth_agreement(source: GaussianMap, target: GaussianMap, T_target_source: S
                           float(diff.median()) / target_extent if n else float("nan"), len(cams))
 
 
-def _in_front(seer: GaussianMap, points: Tensor, cfg: VerifyConfig, tolerance: float, device) -> tuple[int, int]:
-    """Of `points` [P, 3] projecting where `seer` draws in views planned around it: (how many stand in front of
-    its surface by more than `tolerance`, how many projected there), summed over the views."""
+@dataclass
+class SeenSpace:
+    """One map's surface as views planned around it see it, in the map's own frame: what
+    `free_space_violations` holds the other map's centres against. It does not depend on the transform, so one
+    per map serves every candidate of a registration."""
+
+    centres: Tensor
+    """[P, 3] float64 the map's opaque centres (opacity ≥ `min_opacity`)."""
+    buffers: DepthBuffers
+    """Its depth in `free_space_views` views of `free_space_size` pixels across, planned around it."""
+
+
+def seen_space(gmap: GaussianMap, cfg: VerifyConfig, device="cpu") -> SeenSpace:
+    m = gmap.select(gmap.opacities >= cfg.min_opacity).without_features()
     W = cfg.free_space_size
     H = max(1, round(0.75 * W))
-    cams = plan_views(seer, cfg.free_space_views, 0, W, H, oriented=True)
-    buffers = depth_buffers(seer, cams.c2w, cams.K, torch.tensor([[W, H]] * len(cams.c2w)), W, cfg.min_alpha, device)
+    cams = plan_views(m, cfg.free_space_views, 0, W, H, oriented=True) if len(m) else None
+    buffers = (depth_buffers(m, cams.c2w, cams.K, torch.tensor([[W, H]] * len(cams.c2w)), W, cfg.min_alpha, device)
+               if cams is not None else DepthBuffers(torch.zeros(0, 4, 4), torch.zeros(0, 3, 3), []))
+    return SeenSpace(m.means.detach().double().cpu(), buffers)
+
+
+def _in_front(buffers: DepthBuffers, points: Tensor, tolerance: float) -> tuple[int, int]:
+    """Of `points` [P, 3] projecting where the buffers' map draws: (how many stand in front of its surface by more
+    than `tolerance`, how many projected there), summed over the views."""
     front = counted = 0
     for i, d in enumerate(buffers.depth):
         uv, z, inside = project_into(points, buffers.c2w[i], buffers.K[i], d.shape[1], d.shape[0])
@@ -232,17 +250,25 @@ def _in_front(seer: GaussianMap, points: Tensor, cfg: VerifyConfig, tolerance: f
 
 
 def free_space_violations(source: GaussianMap, target: GaussianMap, T_target_source: Sim3, cfg: VerifyConfig,
-                          target_extent: float, device: str = "cpu") -> float:
+                          target_extent: float, device: str = "cpu", seen: dict | None = None) -> float:
     """The larger of the two fractions: the moved source's opaque centres in front of the target's surface in
     views planned around the target, and the target's in front of the moved source's in views planned around
-    it (nan when no centre projects where the other draws)."""
-    opaque = lambda m: m.select(m.opacities >= cfg.min_opacity).without_features()  # noqa: E731
-    tgt, moved = opaque(target), opaque(source.transformed(T_target_source))
-    if len(tgt) < 10 or len(moved) < 10:
+    it (nan when no centre projects where the other draws). seen: a dict of the two maps' `SeenSpace`
+    ('source', 'target'), filled on first use: pass the same one for every transform between the same two maps
+    (and config) so that each map is rendered once."""
+    seen = {} if seen is None else seen
+    for key, m in (("source", source), ("target", target)):
+        if key not in seen:
+            seen[key] = seen_space(m, cfg, device)
+    src, tgt = seen["source"], seen["target"]
+    if len(tgt.centres) < 10 or len(src.centres) < 10:
         return float("nan")
     tol = cfg.free_space_tolerance * target_extent
+    # The source's views are planned around it in its own frame: the moved source's, moved back.
     fractions = []
-    for seer, other in ((tgt, moved), (moved, tgt)):
-        front, counted = _in_front(seer, other.means.double().cpu(), cfg, tol, device)
+    for buffers, points, tolerance in ((tgt.buffers, T_target_source.apply(src.centres), tol),
+                                       (src.buffers, T_target_source.inverse().apply(tgt.centres),
+                                        tol / T_target_source.s)):
+        front, counted = _in_front(buffers, points, tolerance)
         fractions.append(front / counted if counted else float("nan"))
     return max(fractions) if all(f == f for f in fractions) else float("nan")
