@@ -56,6 +56,9 @@ class BenchFoxFusion:
     """Sub-folder of OUT for this finetuning (compare settings on one registration with --reuse-registration)."""
     register_args: str = "--force"
     """Extra ns-siren-register options, as one string (split like a shell line)."""
+    coverage_masks: bool = False
+    """ns-siren-finetune's --coverage-masks (each pixel of a submap's view supervises only where that submap's
+    cameras saw the place at least as often as the other's)."""
     reuse_registration: bool = False
     """Keep PAIR/fusion_eval/registration when it holds a fused run."""
     floater_voxel: float = 0.01
@@ -127,8 +130,8 @@ def main(args: BenchFoxFusion) -> None:
 
     supports, voxel = None, None  # the submaps' confident content, once the fusion exists
 
-    def quality(gmap, stage: str) -> dict:
-        q = map_quality(gmap, photos, model_frame(gmap), args.device, save_dir=out / "renders" / stage)
+    def quality(gmap, stage: str, frame_of=None) -> dict:
+        q = map_quality(gmap, photos, model_frame(frame_of or gmap), args.device, save_dir=out / "renders" / stage)
         q["gaussians"] = len(gmap)
         if supports is not None:
             q["floaters"] = count_floaters(gmap, supports, voxel)
@@ -155,17 +158,19 @@ def main(args: BenchFoxFusion) -> None:
     start_step = int(fused_map.extra["step"])
     lo, hi = fused_map.robust_box()
     voxel = args.floater_voxel * (hi - lo).norm().item()
-    supports = []
+    supports, moved = [], []
     for sub in read_fused_record(fused).submaps:
-        m = read_map(sub.path).transformed(sub.T_fused_submap)
-        supports.append(supported_cells(m.means[m.opacities >= args.support_opacity], voxel))
+        moved.append(read_map(sub.path).transformed(sub.T_fused_submap))
+        supports.append(supported_cells(moved[-1].means[moved[-1].opacities >= args.support_opacity], voxel))
+    # the source alone, moved by the registration: what the fusion could take from it at these photos
+    results["source_only"] = quality(moved[-1], "source_only", frame_of=fused_map)
     results["fused"] = quality(fused_map, "fused")
 
     half = args.views // 2
     t0 = time.perf_counter()
     ft = finetune(FinetuneConfig(load_config=fused, output_dir=out / args.label, iterations=args.iterations,
                                  steps_per_save=args.save_every, save_only_latest_checkpoint=False, prune=args.prune,
-                                 densify=args.densify,
+                                 densify=args.densify, coverage_masks=args.coverage_masks,
                                  device=args.device,
                                  views=ViewPlanConfig(orbit=half, random=args.views - half,
                                                       width=args.view_size[0], height=args.view_size[1],
@@ -187,7 +192,7 @@ def main(args: BenchFoxFusion) -> None:
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / f"{args.label}_eval.json", json.dumps(results, indent=2) + "\n")
     print(f"\n| map | PSNR (dB) | SSIM | Gaussians | floaters | gap closed |\n|---|---|---|---|---|---|")
-    for name in ("reference", "target_only", "fused"):
+    for name in ("reference", "target_only", "source_only", "fused"):
         r = results[name]
         fl = f"{r['floaters']:,}" if "floaters" in r else ""
         print(f"| {name} | {r['psnr']:.2f} ± {r['psnr_std']:.2f} | {r['ssim']:.3f} | {r['gaussians']:,} | {fl} | |")
@@ -197,7 +202,11 @@ def main(args: BenchFoxFusion) -> None:
         print(f"| finetuned {r['iterations']} it{t} | {r['psnr']:.2f} ± {r['psnr_std']:.2f} | {r['ssim']:.3f} | "
               f"{r['gaussians']:,} | {r['floaters']:,} | {g} |")
     stages = ["photo", "reference", "target_only", "fused"] + [f"{args.label}_{r['iterations']}" for r in rows]
-    montage(out / "renders", stages, photos.names[:3], out / f"{args.label}_renders.png")
+    # the three photos that finetuning changed most, in capture order
+    change = {f["name"]: abs(l["psnr"] - f["psnr"]) for f, l in zip(results["fused"]["per_image"],
+                                                                    (rows[-1] if rows else results["fused"])["per_image"])}
+    shown = sorted(sorted(photos.names, key=lambda n: -change.get(n, 0.0))[:3], key=photos.names.index)
+    montage(out / "renders", stages, shown, out / f"{args.label}_renders.png")
     print(f"wrote {out / f'{args.label}_eval.json'} and {out / f'{args.label}_renders.png'}")
 
 

@@ -31,7 +31,7 @@ echo "pair trained at $(( $(date +%s) - T0 )) s"
 reg="--force"
 python3 -c "import open3d" 2>/dev/null || reg="--force --coarse.route semantic"
 python3 scripts/bench_fox_fusion.py "$FOX"/heldout --device cuda --iterations "$FT_ITERS" --save-every "$FT_SAVE" \
-  --views 48 --view-size 480 360 --register-args="$reg" ${FUSION_ARGS:-} 2>&1 | grep --line-buffered -v "^I20"
+  --views ${VIEWS:-48} --view-size 480 360 --register-args="$reg" ${FUSION_ARGS:-} 2>&1 | grep --line-buffered -v "^I20"
 cp "$FOX"/heldout/fusion_eval/*_eval.json "$OUT/" 2>/dev/null
 cp "$FOX"/heldout/fusion_eval/registration/transform.json "$OUT/" 2>/dev/null
 cp "$FOX"/heldout/fusion_eval/*_renders.png "$OUT/" 2>/dev/null

@@ -70,10 +70,13 @@ class FinetuneConfig:
     field of view)."""
     mask_min_alpha: float = 0.5
     """A pixel supervises the fused map only where its submap's accumulated opacity reaches this."""
-    coverage_masks: bool = True
+    coverage_masks: bool = False
     """Also mask each view to the part of its submap that the submap's own training cameras saw, in at least as
     many views as any other submap's (depth-tested; for submaps that are nerfstudio runs whose dataset is still
-    where their config.yml says; .ply submaps: opacity only)."""
+    where their config.yml says; .ply submaps: opacity only). Off by default since the views sit at the
+    submaps' training cameras: there each submap's render is what its photos showed, and the masks kept the
+    source's views from correcting where the fusion kept the target's Gaussians (real fox pair, 150 CPU
+    iterations: 24 % of the gap to an all-photos run closed with them, 53 % without)."""
     coverage_tolerance: float = 0.1
     """How far behind a submap's surface, as a fraction of the depth, a point still counts as seen by its
     cameras (as the fusion's --fusion.coverage-tolerance)."""
