@@ -442,6 +442,10 @@ def worker(args) -> dict:
         "n_train_images": len(trainer.pipeline.datamanager.train_dataset),
         "torch": torch.__version__,
     }
+    if args.heldout:  # after every memory figure is read: the eval renders are not training
+        from siren_ns.bench.training import heldout_metrics
+
+        result["heldout"] = heldout_metrics(trainer)
     if args.worker == "semantic-splatfacto":
         result["model_overrides"] = list(args.set)
         result["semantic_field_impl"] = getattr(model.semantic_field, "implementation", None)
@@ -511,6 +515,11 @@ def table(results: list[dict]) -> str:
         rows.append("")
         rows.append(f"ratio semantic-splatfacto / splatfacto: {a['iter_ms_mean'] / b['iter_ms_mean']:.3f}x (mean), "
                     f"{a['iter_ms_median'] / b['iter_ms_median']:.3f}x (median); goal ≤ 1.3x")
+    for r in results:
+        if r.get("heldout"):
+            h = r["heldout"]
+            cos = "" if h["feature_cosine"] is None else f", feature cosine {h['feature_cosine']:.4f}"
+            rows.append(f"{r['method']} held out ({len(h['psnr_per_image'])} images): PSNR {h['psnr']:.2f} dB{cos}")
     r0 = results[0]
     rows.append(f"device {r0['device_name']}, torch {r0['torch']}, {r0['iters']} iterations, mean over steps ≥ "
                 f"{r0['warmup']}, images {r0['image_hw'][1]}x{r0['image_hw'][0]} ({r0['n_train_images']} train)")
@@ -540,6 +549,8 @@ def main() -> None:
     p.add_argument("--memory-from", type=int, default=-1,
                    help="first of those steps (default: just before the sync-counted steps)")
     p.add_argument("--tag", default="", help="suffix for profile file names")
+    p.add_argument("--heldout", action="store_true",
+                   help="after training, PSNR (and our feature cosine) on the dataparser's eval split")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--progress", type=int, default=100, help="print every this many steps (0: never)")
     p.add_argument("--timeout", type=float, default=None, help="seconds per method's subprocess")
@@ -587,6 +598,8 @@ def main() -> None:
                 cmd += ["--profile-dir", str(args.profile_dir.resolve())]
             if args.trace:
                 cmd.append("--trace")
+            if args.heldout:
+                cmd.append("--heldout")
             print(f"== {m}: {args.iters} iterations on {args.device}", flush=True)
             t0 = time.perf_counter()
             try:

@@ -37,15 +37,15 @@ else
   echo "no CUDA: gsplat not compiled (dry run)"
 fi
 
-python3 scripts/bench_train.py --data .fox --downscale 4 --iters "$ITERS" --json "$OUT/train_timing.json" --timeout 180
+python3 scripts/bench_train.py --heldout --data .fox --downscale 4 --iters "$ITERS" --json "$OUT/train_timing.json" --timeout 180
 rc=$?
 echo "$ITERS-iteration pair: exit $rc at $(elapsed) s"
 
 # Cheaper semantic settings, each against the baseline above (VARIANTS="a b" with ';'-joined --set lists).
 for v in ${VARIANTS:-}; do
   sets=(); IFS=';' read -ra kvs <<< "$v"; for kv in "${kvs[@]}"; do sets+=(--set "$kv"); done
-  python3 scripts/bench_train.py --data .fox --downscale 4 --iters "$ITERS" --methods semantic-splatfacto "${sets[@]}" \
-    --json "$OUT/train_timing_${v//[^a-zA-Z0-9_=]/_}.json" --timeout 120 --progress 0
+  python3 scripts/bench_train.py --heldout --data .fox --downscale 4 --iters "$ITERS" --methods semantic-splatfacto "${sets[@]}" \
+    --json "$OUT/train_timing_${v//[^a-zA-Z0-9_]/_}.json" --timeout 120 --progress 0
   echo "variant $v: exit $? at $(elapsed) s"
 done
 
@@ -53,7 +53,7 @@ done
 left=$(( 540 - $(elapsed) ))
 if [ "$rc" = 0 ] && [ "$left" -gt 230 ]; then
   per=$(( (left - 10) / 2 ))
-  python3 scripts/bench_train.py --data .fox --downscale 4 --iters "$LONG_ITERS" --warmup 100 --window 250 --progress 250 \
+  python3 scripts/bench_train.py --heldout --data .fox --downscale 4 --iters "$LONG_ITERS" --warmup 100 --window 250 --progress 250 \
     --json "$OUT/train_timing_long.json" --timeout "$per"
   echo "$LONG_ITERS-iteration pair: exit $? at $(elapsed) s"
 else

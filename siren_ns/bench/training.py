@@ -52,19 +52,21 @@ def train(cfg):
 
 
 def heldout_metrics(trainer) -> dict:
-    """Mean held-out PSNR and feature cosine (ψ at back-projected pixels vs the image's features)
-    over the eval split, with per-image lists."""
+    """Mean held-out PSNR and, for semantic-splatfacto, feature cosine (ψ at back-projected pixels vs the
+    image's features) over the eval split, with per-image lists (feature entries None for other models)."""
     import torch
 
     model, dm = trainer.pipeline.model, trainer.pipeline.datamanager
+    semantic = hasattr(dm, "eval_features")
     model.eval()
     psnr, cosine = [], []
     for i in range(len(dm.eval_dataset)):
-        batch = dict(dm.cached_eval[i], semantic_features=dm.eval_features[i])
+        batch = dict(dm.cached_eval[i], **({"semantic_features": dm.eval_features[i]} if semantic else {}))
         with torch.no_grad():
-            out = model.get_outputs_for_camera(dm.eval_dataset.cameras[i : i + 1])
+            out = model.get_outputs_for_camera(dm.eval_dataset.cameras[i : i + 1].to(model.device))
             metrics, _ = model.get_image_metrics_and_images(out, batch)
-        psnr.append(metrics["psnr"])
-        cosine.append(metrics["semantic_cosine"])
-    return {"psnr": sum(psnr) / len(psnr), "feature_cosine": sum(cosine) / len(cosine),
-            "psnr_per_image": psnr, "feature_cosine_per_image": cosine}
+        psnr.append(float(metrics["psnr"]))
+        if semantic:
+            cosine.append(float(metrics["semantic_cosine"]))
+    return {"psnr": sum(psnr) / len(psnr), "feature_cosine": sum(cosine) / len(cosine) if cosine else None,
+            "psnr_per_image": psnr, "feature_cosine_per_image": cosine or None}

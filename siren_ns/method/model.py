@@ -173,8 +173,8 @@ class SemanticSplatfactoModelConfig(SplatfactoModelConfig):
     hash_log2_size: int = 17
     """log2 of the hash table size per level. 17 (the table, its gradient and Adam state: 64 MiB) against 19
     (256 MiB): peak training memory 1.74x splatfacto's instead of 2.66x on the fox capture (H100, 2000 steps),
-    the same step time, held-out feature cosine 0.822 vs 0.827 (CPU). Raise it for scenes much larger than a
-    room."""
+    the same step time; held-out feature cosine on the CPU (fox images_8, two seeds) 0.822 / 0.829 against
+    0.827 / 0.821. Raise it for scenes much larger than a room."""
     hash_features_per_level: int = 2
     """Features per hash-grid level."""
     mlp_hidden_dim: int = 128
