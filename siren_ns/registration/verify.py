@@ -230,7 +230,8 @@ def seen_space(gmap: GaussianMap, cfg: VerifyConfig, device="cpu") -> SeenSpace:
     m = gmap.select(gmap.opacities >= cfg.min_opacity).without_features()
     W = cfg.free_space_size
     H = max(1, round(0.75 * W))
-    cams = plan_views(m, cfg.free_space_views, 0, W, H, oriented=True) if len(m) else None
+    # under 10 centres free_space_violations measures nothing: no views to plan
+    cams = plan_views(m, cfg.free_space_views, 0, W, H, oriented=True) if len(m) >= 10 else None
     buffers = (depth_buffers(m, cams.c2w, cams.K, torch.tensor([[W, H]] * len(cams.c2w)), W, cfg.min_alpha, device)
                if cams is not None else DepthBuffers(torch.zeros(0, 4, 4), torch.zeros(0, 3, 3), []))
     return SeenSpace(m.means.detach().double().cpu(), buffers)
