@@ -132,9 +132,8 @@ def describe(summary: list[dict]) -> str:
         fig = f"{agr:.0%}" if math.isfinite(agr) else (
             f"not checked (one pose with {c['same_pose_as']})" if c.get("same_pose_as") else "not checkable")
         if math.isfinite(agr) and not c["competes"]:
-            fs = c.get("free_space_violations", math.nan)
-            fig += (f" (out: {fs:.0%} of its Gaussians in space seen empty)" if fs == fs and c.get("free_space_out")
-                    else " (out: its support is flat or too little is drawn)")
+            fig += (f" (out: {c['free_space_violations']:.0%} of its Gaussians in space seen empty)"
+                    if c.get("free_space_out") else " (out: its support is flat or too little is drawn)")
         turn = c["rotation_from_result_deg"]
         parts.append(f"{c['label']} {fig}" + (", the result" if turn < 1e-6 else f", {turn:.0f}° from the result"))
     return "candidates' depth agreement: " + "; ".join(parts)

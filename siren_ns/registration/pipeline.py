@@ -433,13 +433,12 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
         c.agreement, c.pixels, c.thickness = st["depth_agreement"], st["depth_pixels"], st["inlier_thickness"]
         c.free_space = st.get("free_space_violations", math.nan)
         checked[i] = {k: v for k, v in st.items()
-                      if k.startswith("depth_") or k in ("inlier_thickness", "free_space_violations")}
+                      if k.startswith("depth_") or k == "inlier_thickness"}
     # A candidate that would compete on depth must also keep out of the space the other map saw empty.
-    for i, (c, _) in enumerate(cands):
+    for c, _ in cands:
         if math.isnan(c.free_space) and valid(c, cfg.verify.min_thickness, cfg.verify.min_pixels):
             c.free_space = free_space_violations(source, target, c.T_target_source, cfg.verify, ext_t, cfg.device,
                                                  seen)
-            checked.setdefault(i, {})["free_space_violations"] = c.free_space
     v = decide([c for c, _ in cands], same, best.trusted, cfg.verify.min_thickness, cfg.verify.min_pixels,
                cfg.contest, max_fs)
     won, pairs = cands[v.winner]
@@ -456,17 +455,9 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
         inl = _support_stats(pairs, won.T_target_source, ext_t, cfg, stats)
         stats.update(checked.get(v.winner, {}))  # a runner-up's, or a route's refused before its depth check
         counts = dict(results[won.route].counts, inlier_pairs=int(inl.sum()))
-    stats["contest"], stats["contest_winner"] = summary, won.label
-    trusted, reason = v.trusted, v.reason
-    if trusted:  # depth agreement won the contest; the winner must not stand in space the other map saw empty
-        fs = won.free_space
-        if math.isnan(fs):
-            fs = free_space_violations(source, target, won.T_target_source, cfg.verify, ext_t, cfg.device, seen)
-        stats["free_space_violations"] = fs
-        if fs > cfg.verify.max_free_space:
-            trusted, reason = False, (f"{reason}; but {fs:.0%} of one map's Gaussians stand in space the other saw "
-                                      f"empty (at most {cfg.verify.max_free_space:.0%} allowed)")
-    return RouteResult(won.route, won.T_target_source, trusted, reason, counts, stats, best.seconds), True
+    # decide() lets no candidate win that stands in space the other map saw empty: its figure was measured above
+    stats["contest"], stats["contest_winner"], stats["free_space_violations"] = summary, won.label, won.free_space
+    return RouteResult(won.route, won.T_target_source, v.trusted, v.reason, counts, stats, best.seconds), True
 
 
 def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
