@@ -29,40 +29,47 @@ from siren_ns.bench.pairs import SUITES, make_registration_pair
 from siren_ns.geometry import metrics
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.io.atomic import write_text_atomic
-from siren_ns.registration.fine import FineConfig, _rotation, overlap_points, refine
+from siren_ns.geometry.axis_angle import axis_angle_to_rotmat
+from siren_ns.registration.fine import FineConfig, overlap_points, refine
 from siren_ns.registration.local_features import LocalFeatureConfig
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair
 
-STARTS = {"rot 1°": (1.0, 0.0), "rot 3°": (3.0, 0.0), "rot 10°": (10.0, 0.0), "shift 2 %": (0.0, 0.02),
+STARTS = {"truth": (0.0, 0.0), "rot 1°": (1.0, 0.0), "rot 3°": (3.0, 0.0), "rot 10°": (10.0, 0.0), "shift 2 %": (0.0, 0.02),
           "shift 5 %": (0.0, 0.05)}
 """Errors put onto the coarse result for the basin rows: (degrees about the overlap's centre, shift as a fraction
-of the target's extent)."""
+of the target's extent); "truth" starts at the ground truth instead, so that its first update is the bias of the
+fine stage's residual on these maps."""
 
 
 def _errors(T, T_true, source, target) -> dict:
     return metrics.registration_errors(T, T_true, source.means.double(), target.robust_extent())
 
 
-def _pairs(args) -> list[tuple[str, object, object, Sim3]]:
+def _pairs(args) -> list[tuple[str, object, object, Sim3, tuple]]:
+    """(name, source, target, ground truth, training cameras (source's, target's) as ns-siren-register reads them)"""
     out = []
     for suite in args.suites:
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             p = make_registration_pair(SUITES[suite](seed))
-            out.append((f"{suite}-{seed}", p.source, p.target, p.T_target_source))
+            out.append((f"{suite}-{seed}", p.source, p.target, p.T_target_source, (None, None)))
     for folder in args.fox:
         from siren_ns.bench.fox_pairs import read_pair
         from siren_ns.io import read_map
         from siren_ns.geometry.frames import in_model_frames
 
         pair = read_pair(folder)
+        from siren_ns.io.training_cameras import map_training_cameras
+
         s, t = read_map(pair.source_config), read_map(pair.target_config)
-        out.append((f"fox-{Path(folder).name}", s, t, in_model_frames(pair.T_target_source, s.extra, t.extra)))
+        cams = (None, None) if args.planned_views else tuple(
+            map_training_cameras(c)[0] for c in (pair.source_config, pair.target_config))
+        out.append((f"fox-{Path(folder).name}", s, t, in_model_frames(pair.T_target_source, s.extra, t.extra), cams))
     return out
 
 
 def _moved(T: Sim3, centre: torch.Tensor, deg: float, shift: float, ext: float) -> Sim3:
     axis = torch.nn.functional.normalize(torch.tensor([0.3, -0.5, 0.8], dtype=torch.float64), dim=0)
-    R = _rotation(axis * math.radians(deg))
+    R = axis_angle_to_rotmat(axis * math.radians(deg))
     return Sim3(1.0, R, centre - R @ centre + shift * ext * axis) @ T
 
 
@@ -76,6 +83,11 @@ def main() -> None:
                     help="fine solvers of the basin rows: depth, photometric, sfm (sfm uses SIFT)")
     ap.add_argument("--starts", nargs="*", default=list(STARTS), help=f"basin starts, of {list(STARTS)}")
     ap.add_argument("--no-ablation", action="store_true")
+    ap.add_argument("--coarse-route", default="auto", help="the coarse route of the basin rows' start (auto, "
+                    "semantic: a machine without open3d)")
+    ap.add_argument("--device", default="cpu", help="registration's and renders' device (cpu, cuda)")
+    ap.add_argument("--planned-views", action="store_true",
+                    help="give the fine stage no training cameras (its poses are then planned around the overlap)")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--markdown", type=Path)
     args = ap.parse_args()
@@ -86,7 +98,7 @@ def main() -> None:
         rows.append(row)
         print(json.dumps(row, default=str), flush=True)
 
-    for name, source, target, T_true in _pairs(args):
+    for name, source, target, T_true, training in _pairs(args):
         coarse_T = None
         if not args.no_ablation:
             for method in ("nr", "r"):
@@ -94,8 +106,9 @@ def main() -> None:
                     label = f"SIREN-{method.upper()}" + (" + fine" if with_fine else "")
                     t0 = time.perf_counter()
                     try:
-                        res = register_pair(source, target, CoarseConfig(method=method),
-                                            fine=FineConfig() if with_fine else None)
+                        res = register_pair(source, target, CoarseConfig(method=method, device=args.device),
+                                            fine=FineConfig(device=args.device) if with_fine else None,
+                                            training=training)
                     except RegistrationError as e:
                         emit({"kind": "ablation", "pair": name, "method": label, "error": str(e)})
                         continue
@@ -110,21 +123,24 @@ def main() -> None:
                                    render_agreement=res.fine["render_agreement"], fine_reason=res.fine["reason"])
                     emit(row)
         if coarse_T is None:
-            coarse_T = register_pair(source, target, CoarseConfig()).T_target_source
+            coarse_T = register_pair(source, target, CoarseConfig(route=args.coarse_route, device=args.device)
+                                     ).T_target_source
         ext = target.robust_extent()
         centre = overlap_points(source, target, coarse_T, 0.02 * ext, 0.3).mean(0)
         for start in args.starts:
             deg, shift = STARTS[start]
-            T0 = _moved(coarse_T, centre, deg, shift, ext)
+            T0 = T_true if start == "truth" else _moved(coarse_T, centre, deg, shift, ext)
             for solver in args.solvers:
-                cfg = FineConfig(solver=solver, rounds=4,
+                cfg = FineConfig(solver=solver, rounds=4, device=args.device,
                                  features=LocalFeatureConfig(method="sift" if solver == "sfm" else "flow"))
                 t0 = time.perf_counter()
-                r = refine(source, target, T0, cfg)
+                r = refine(source, target, T0, cfg, training=training)
+                first = r.rounds[0] if r.rounds else {}
                 emit({"kind": "basin", "pair": name, "start": start, "solver": solver,
                       "start_errors": _errors(T0, T_true, source, target),
                       **_errors(r.T_target_source, T_true, source, target), "refined": r.refined,
-                      "confirmed": r.confirmed, "render_agreement": r.render_agreement,
+                      "confirmed": r.confirmed, "render_agreement": r.render_agreement, "views": r.views.get("from"),
+                      "first_update_deg": first.get("update_deg"), "first_inliers": first.get("inliers"),
                       "seconds": time.perf_counter() - t0, "reason": r.reason})
 
     md = [f"Machine: {machine}.", "", "| pair | method | RE ° | TE % | SE % | trusted | fine | seconds (coarse + fine) |",
@@ -139,13 +155,14 @@ def main() -> None:
                 else ", not confirmed") + f" ({r['render_agreement']:.0%})")
         md.append(f"| {r['pair']} | {r['method']} | {r['RE_deg']:.3f} | {r['TE_pct']:.3f} | {r['SE_pct']:.3f} | "
                   f"{r['trusted']} | {fine} | {r['seconds'].get('total', 0):.1f} |")
-    md += ["", "| pair | start | solver | start RE ° / TE % | RE ° | TE % | SE % | refined | confirmed | seconds |",
-           "|---|---|---|---|---:|---:|---:|---|---|---:|"]
+    md += ["", "| pair | start | solver | views | start RE ° / TE % | first update ° | RE ° | TE % | SE % | refined | "
+           "confirmed | seconds |", "|---|---|---|---|---|---:|---:|---:|---:|---|---|---:|"]
     for r in rows:
         if r["kind"] == "basin":
             se = r["start_errors"]
-            md.append(f"| {r['pair']} | {r['start']} | {r['solver']} | {se['RE_deg']:.2f} / {se['TE_pct']:.2f} | "
-                      f"{r['RE_deg']:.3f} | {r['TE_pct']:.3f} | {r['SE_pct']:.3f} | {r['refined']} | {r['confirmed']} | "
+            first = "—" if r["first_update_deg"] is None else f"{r['first_update_deg']:.3f}"
+            md.append(f"| {r['pair']} | {r['start']} | {r['solver']} | {r['views']} | {se['RE_deg']:.2f} / "
+                      f"{se['TE_pct']:.2f} | {first} | {r['RE_deg']:.3f} | {r['TE_pct']:.3f} | {r['SE_pct']:.3f} | {r['refined']} | {r['confirmed']} | "
                       f"{r['seconds']:.1f} |")
     text = "\n".join(md)
     print(text)

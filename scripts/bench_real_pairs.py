@@ -38,6 +38,8 @@ from siren_ns.geometry import metrics  # noqa: E402
 from siren_ns.geometry.sh_rotation import sh_to_rgb  # noqa: E402
 from siren_ns.io import read_map  # noqa: E402
 from siren_ns.io.atomic import write_text_atomic  # noqa: E402
+from siren_ns.io.training_cameras import map_training_cameras  # noqa: E402
+from siren_ns.geometry.sim3 import Sim3  # noqa: E402
 from siren_ns.registration.fine import FineConfig  # noqa: E402
 from siren_ns.geometry.frames import in_model_frames  # noqa: E402
 from siren_ns.registration.lift import LiftConfig, lift_features  # noqa: E402
@@ -61,6 +63,7 @@ FINE = {
     "baked (auto) + fine (SIFT)": ("baked (auto)", FineConfig(features=_SIFT)),
     "baked (auto) + fine (XFeat+LighterGlue)": ("baked (auto)", FineConfig(features=LocalFeatureConfig(method="xfeat"))),
     "baked (auto) + fine (sfm)": ("baked (auto)", FineConfig(features=_SIFT, solver="sfm")),
+    "semantic + fine": ("semantic", FineConfig()),
     "SIREN-NR + fine": ("SIREN-NR", FineConfig()),
     "lifted (auto) + fine": ("lifted (auto)", FineConfig()),
     "geometric + fine": ("geometric", FineConfig()),
@@ -72,9 +75,15 @@ def _errors(T, T_true, source, target) -> dict:
     return metrics.registration_errors(T, T_true, source.means.double(), target.robust_extent())
 
 
-def run_pair(path: Path, methods: tuple[str, ...] = (), open3d: bool = True) -> list[dict]:
+def run_pair(path: Path, methods: tuple[str, ...] = (), open3d: bool = True, device: str = "cpu",
+             cameras: bool = True) -> list[dict]:
     pair = read_pair(path)
     source, target = read_map(pair.source_config), read_map(pair.target_config)
+    # The runs' training cameras, as ns-siren-register reads them (the fine stage renders at them); a plain .ply
+    # brings none.
+    cams = lambda p: map_training_cameras(p)[0] if cameras and p is not None else None  # noqa: E731
+    training = {False: (cams(pair.source_config), cams(pair.target_config)),
+                True: (cams(pair.source_plain_ply), cams(pair.target_config))}
     T_true = in_model_frames(pair.T_target_source, source.extra, target.extra)
     rows = []
     lifted: dict[str, tuple] = {}  # a lifted map and its lifting seconds, lifted once for all rows
@@ -87,7 +96,8 @@ def run_pair(path: Path, methods: tuple[str, ...] = (), open3d: bool = True) -> 
         return lifted[name]
 
     for name, (coarse_name, fine) in {**{n: (n, None) for n in OURS}, **FINE}.items():
-        cfg, src, tgt, extra = OURS[coarse_name], source, target, {}
+        cfg, src, tgt, extra = dataclasses.replace(OURS[coarse_name], device=device), source, target, {}
+        fine = None if fine is None else dataclasses.replace(fine, device=device)
         if methods and name not in methods:
             continue
         if "lifted" in name:
@@ -99,7 +109,7 @@ def run_pair(path: Path, methods: tuple[str, ...] = (), open3d: bool = True) -> 
                 extra["lift_seconds"] += seconds
         t0 = time.perf_counter()
         try:
-            res = register_pair(src, tgt, cfg, fine=fine)
+            res = register_pair(src, tgt, cfg, fine=fine, training=training["lifted" in name])
         except RegistrationError as e:
             rows.append({"pair": pair.root.name, "method": name, "error": str(e), **extra})
             print(json.dumps(rows[-1]), flush=True)
@@ -108,7 +118,8 @@ def run_pair(path: Path, methods: tuple[str, ...] = (), open3d: bool = True) -> 
                      "trusted": res.trusted, "route": res.route, "reason": res.reason,
                      "seconds": res.seconds, "wall_seconds": time.perf_counter() - t0,
                      "routes": {k: {"trusted": v["trusted"], "support": v["support"]} for k, v in res.routes.items()},
-                     **({"fine": {k: res.fine.get(k) for k in ("refined", "confirmed", "reason", "render_agreement")}}
+                     **({"fine": {k: res.fine.get(k) for k in ("refined", "confirmed", "reason", "render_agreement")},
+                         "coarse": _errors(Sim3.from_dict(res.fine["T_target_source_coarse"]), T_true, source, target)}
                         if res.fine else {}),
                      **extra})
         print(json.dumps({k: v for k, v in rows[-1].items() if k != "routes"}, default=str), flush=True)
@@ -127,11 +138,12 @@ def run_pair(path: Path, methods: tuple[str, ...] = (), open3d: bool = True) -> 
 
 def markdown(rows: list[dict], machine: str) -> str:
     lines = [f"Machine: {machine}.", "",
-             "| pair | method | RE ° | TE % | SE % | trusted | route | support (agreeing pairs, coverage, depth agreement) | seconds |",
-             "|---|---|---:|---:|---:|---|---|---|---:|"]
+             "| pair | method | RE ° | TE % | SE % | before the fine stage (RE °) | trusted | route | support (agreeing pairs, "
+             "coverage, depth agreement) | seconds |",
+             "|---|---|---:|---:|---:|---:|---|---|---|---:|"]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r['pair']} | {r['method']} | — | — | — | refused | | {r['error'][:90]} | |")
+            lines.append(f"| {r['pair']} | {r['method']} | — | — | — | | refused | | {r['error'][:90]} | |")
             continue
         sup = ""
         if "routes" in r:
@@ -140,8 +152,9 @@ def markdown(rows: list[dict], machine: str) -> str:
             if "depth_agreement" in s:
                 sup += f", {s['depth_agreement']:.0%}"
         secs = r["seconds"]["total"] + r.get("lift_seconds", 0.0)
+        before = f"{r['coarse']['RE_deg']:.3f}" if "coarse" in r else ""
         lines.append(f"| {r['pair']} | {r['method']} | {r['RE_deg']:.3f} | {r['TE_pct']:.3f} | {r['SE_pct']:.3f} | "
-                     f"{r.get('trusted', '—')} | {r.get('route', '—')} | {sup} | {secs:.1f} |")
+                     f"{before} | {r.get('trusted', '—')} | {r.get('route', '—')} | {sup} | {secs:.1f} |")
     return "\n".join(lines)
 
 
@@ -152,11 +165,17 @@ def main() -> None:
     ap.add_argument("--markdown", type=Path)
     ap.add_argument("--methods", nargs="+", default=(), help=f"a subset of {[*OURS, *FINE]} (default: all)")
     ap.add_argument("--no-open3d", action="store_true", help="leave out Open3D's classical pipeline")
+    ap.add_argument("--device", default="cpu", help="registration's device (cpu, cuda)")
+    ap.add_argument("--planned-views", action="store_true",
+                    help="give the fine stage no training cameras (its poses are then planned around the overlap)")
     args = ap.parse_args()
     cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                 if ln.startswith("model name")), "?")
     machine = f"{cpu}, {torch.get_num_threads()} torch threads"
-    rows = [r for p in args.pairs for r in run_pair(p, tuple(args.methods), not args.no_open3d)]
+    if args.device != "cpu":
+        machine += f", registration on {torch.cuda.get_device_name() if args.device.startswith('cuda') else args.device}"
+    rows = [r for p in args.pairs
+            for r in run_pair(p, tuple(args.methods), not args.no_open3d, args.device, not args.planned_views)]
     md = markdown(rows, machine)
     print(md)
     if args.json:

@@ -180,6 +180,21 @@ def test_fine_stage_brings_a_perturbed_transform_back(self_pair, solver, feature
     assert len(res.rounds) >= 2 and res.rounds[0]["update_deg"] > 1.0
 
 
+def test_a_round_that_raises_the_geometric_cost_is_refused_without_rendering_it(self_pair, monkeypatch):
+    source, target, T_true = self_pair
+    start = _perturbed(source, target, T_true, 3.0, 0.02)
+    cfg = F.FineConfig(views=6, width=96, height=72, rounds=3)
+    renders = []
+    render_map = F.render_map
+    monkeypatch.setattr(F, "render_map", lambda *a, **k: renders.append(1) or render_map(*a, **k))
+    # A tolerance of -1: any geometric cost counts as raised, so no round can be kept.
+    res = F.refine(source, target, start, dataclasses.replace(cfg, geometric_tolerance=-1.0))
+    assert not res.refined and res.T_target_source is start
+    assert len(renders) == 2  # the target and the source at the start; not the refused estimate
+    assert "raised the alignment cost" in res.reason and res.rounds[-1].keys() == {"geometric_cost"}
+    assert res.rounds[0]["update_deg"] > 1.0  # round 1 found the residual: only the never-worse rule refused it
+
+
 def test_fine_stage_keeps_a_transform_it_cannot_confirm(self_pair):
     source, target, T_true = self_pair
     wrong = _perturbed(source, target, T_true, 90.0, 0.0)

@@ -64,9 +64,11 @@ def heldout_metrics(trainer) -> dict:
         batch = dict(dm.cached_eval[i], **({"semantic_features": dm.eval_features[i]} if semantic else {}))
         with torch.no_grad():
             out = model.get_outputs_for_camera(dm.eval_dataset.cameras[i : i + 1].to(model.device))
-            metrics, _ = model.get_image_metrics_and_images(out, batch)
-        psnr.append(float(metrics["psnr"]))
-        if semantic:
-            cosine.append(float(metrics["semantic_cosine"]))
+            # PSNR as splatfacto's own metrics compute it, without them: they call LPIPS, which a machine
+            # without its weights has not built.
+            gt = model.composite_with_background(model.get_gt_img(batch["image"]), out["background"])
+            psnr.append(float(model.psnr(torch.moveaxis(gt, -1, 0)[None], torch.moveaxis(out["rgb"], -1, 0)[None])))
+            if semantic:
+                cosine.append(float(model.semantic_cosine(out, batch)))
     return {"psnr": sum(psnr) / len(psnr), "feature_cosine": sum(cosine) / len(cosine) if cosine else None,
             "psnr_per_image": psnr, "feature_cosine_per_image": cosine or None}

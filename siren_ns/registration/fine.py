@@ -629,18 +629,24 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
     T = T_coarse
     confirmed = False
     stop = "rounds exhausted"
+    raised = lambda g, than: g > than * (1 + cfg.geometric_tolerance)  # noqa: E731
     for k in range(cfg.rounds + 1):
+        gcost = geometric_cost(T)
         if k > 0:
+            if raised(gcost, estimates[-1][1]) and raised(gcost, estimates[0][1]):
+                # Refused whatever its renders show, and never better than the coarse result: not rendered.
+                rounds.append({"geometric_cost": gcost})
+                stop = f"round {k} raised the alignment cost"
+                break
             progress(f"fine stage: round {k}: re-rendering the source")
             t = time.perf_counter()
             s_render = render_source(T)
             seconds["render"] += time.perf_counter() - t
         cost, pixels = photometric_cost(t_render, s_render)
-        gcost = geometric_cost(T)
         estimates.append((cost, gcost, T, s_render))
         info: dict = {"cost": cost, "geometric_cost": gcost, "pixels": pixels}
         rounds.append(info)
-        if k > 0 and (cost > estimates[-2][0] or gcost > estimates[-2][1] * (1 + cfg.geometric_tolerance)):
+        if k > 0 and (cost > estimates[-2][0] or raised(gcost, estimates[-2][1])):
             stop = f"round {k} raised the alignment cost"
             break
         if k == cfg.rounds:
@@ -701,7 +707,7 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
     # Never worse: a refinement replaces the coarse transform only if it lowers the photometric cost and does
     # not raise the geometric one (the objective the coarse stage's ICP polish minimised).
     cost_before, gcost_before, _, _ = estimates[0]
-    better = [e for e in estimates[1:] if e[0] < cost_before and e[1] <= gcost_before * (1 + cfg.geometric_tolerance)]
+    better = [e for e in estimates[1:] if e[0] < cost_before and not raised(e[1], gcost_before)]
     best_cost, best_gcost, best_T, s_render = min(better, key=lambda e: e[0]) if better else estimates[0]
     if best_T is not T_coarse and cfg.polish.enabled:
         # ICP on the centres, started at the renders' optimum, can be point-accurate; but two separately trained
