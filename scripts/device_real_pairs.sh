@@ -27,13 +27,13 @@ if [ "$STAGE" != register ]; then
 fi
 [ "$STAGE" = train ] && return 0
 python3 scripts/bench_real_pairs.py "$PAIRS"/heldout --device cuda --no-open3d \
-  --methods semantic "semantic + fine" SIREN-NR "SIREN-NR + fine" --json "$OUT/real_pairs_gpu.json" \
+  --methods semantic "semantic + fine" --json "$OUT/real_pairs_gpu.json" \
   --markdown "$OUT/real_pairs_gpu.md" 2>&1 | grep --line-buffered -v "^I20"
 echo "real pairs done at $(( $(date +%s) - T0 )) s"
 python3 scripts/bench_fine.py --suites --fox "$PAIRS"/heldout --no-ablation --coarse-route semantic --device cuda \
   --starts truth "rot 1°" "rot 3°" --solvers depth photometric --json "$OUT/fine_gpu.json" --markdown "$OUT/fine_gpu.md" 2>&1 |
   grep --line-buffered -v "^I20"
-python3 scripts/bench_fine.py --suites --fox "$PAIRS"/heldout --no-ablation --coarse-route semantic --device cuda \
+[ $(( $(date +%s) - T0 )) -lt 480 ] && python3 scripts/bench_fine.py --suites --fox "$PAIRS"/heldout --no-ablation --coarse-route semantic --device cuda \
   --planned-views --starts truth --solvers depth --json "$OUT/fine_gpu_planned.json" --markdown "$OUT/fine_gpu_planned.md" 2>&1 |
   grep --line-buffered -v "^I20"
 echo "total $(( $(date +%s) - T0 )) s"
