@@ -31,7 +31,7 @@ python3 scripts/bench_real_pairs.py "$PAIRS"/heldout --device cuda --no-open3d \
   --markdown "$OUT/real_pairs_gpu.md" 2>&1 | grep --line-buffered -v "^I20"
 echo "real pairs done at $(( $(date +%s) - T0 )) s"
 python3 scripts/bench_fine.py --suites --fox "$PAIRS"/heldout --no-ablation --coarse-route semantic --device cuda \
-  --starts truth "rot 1°" "rot 3°" --solvers depth photometric --json "$OUT/fine_gpu.json" --markdown "$OUT/fine_gpu.md" 2>&1 |
+  --starts truth "rot 1°" --solvers depth photometric --json "$OUT/fine_gpu.json" --markdown "$OUT/fine_gpu.md" 2>&1 |
   grep --line-buffered -v "^I20"
 [ $(( $(date +%s) - T0 )) -lt 480 ] && python3 scripts/bench_fine.py --suites --fox "$PAIRS"/heldout --no-ablation --coarse-route semantic --device cuda \
   --planned-views --starts truth --solvers depth --json "$OUT/fine_gpu_planned.json" --markdown "$OUT/fine_gpu_planned.md" 2>&1 |
