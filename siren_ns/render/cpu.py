@@ -25,6 +25,10 @@ TRANSMITTANCE_MIN = 1e-4
 TILE_SIZE = 16
 OVERDRAW_FOR_VISIBILITY_PASS = 64
 """Candidate pairs per pixel above which `composite` first drops pairs behind saturated pixels."""
+VISIBILITY_CHUNK_PER_PIXEL = 16
+"""The visibility pass takes the pairs in depth-ordered chunks of at most this many per pixel: the front chunks
+saturate most pixels, so the rows behind them drop out sooner (a 90k-Gaussian map's 16 free-space views of
+128×96, 2 cores: 3.45 → 2.34 s against chunks of the whole pair budget; 4 per pixel 3.13 s, 32 2.40 s)."""
 
 
 def _row_spans(means2d: Tensor, conics: Tensor, opacities: Tensor, radii: Tensor, width: int, height: int, tile_size: int):
@@ -245,7 +249,8 @@ def _pairs(means2d, conics, opacities, depths, radii, width: int, height: int, t
         pix, order = _sort_by_pixel(pix, width * height)
         g = g.index_select(0, order)
     else:
-        g, pix = _contributing_pairs(means2d, conics, opacities, rows, width, height, pair_budget)
+        chunk = min(pair_budget, VISIBILITY_CHUNK_PER_PIXEL * width * height)
+        g, pix = _contributing_pairs(means2d, conics, opacities, rows, width, height, chunk)
     return g, pix
 
 
