@@ -87,6 +87,18 @@ def test_torch_cpu_matches_gsplat_cuda(sh_degree, n_features, seed):
         assert rec["features_rel"] < 1e-3
 
 
+def test_depth_only_render_on_cuda_matches_the_cpus():
+    from siren_ns.render import render_map
+
+    gmap = random_map(3000, sh_degree=3, seed=4, spread=0.6, size=0.03)
+    cams = orbit_cameras(torch.zeros(3), 2.5, 3, width=96, height=72, fov_x_deg=55)
+    ours = render_map(gmap, cams, depth_only=True)
+    ref = render_map(gmap.to("cuda"), cams, depth_only=True)
+    assert ours.rgb is None and ref.rgb is None
+    assert (ours.alpha - ref.alpha.cpu()).abs().max() < 2e-2
+    assert _rel(ours.depth * ours.alpha, (ref.depth * ref.alpha).cpu()) < 1e-3
+
+
 def test_hash_grid_cuda_matches_cpu():
     from siren_ns.method.hashgrid import HashGridEncoding
 

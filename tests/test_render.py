@@ -119,6 +119,18 @@ def test_rasterize_outputs_depth_alpha_features_background(small_cameras):
     assert (out.depth[..., 0][hit] >= z.min() - 1e-4).all() and (out.depth[..., 0][hit] <= z.max() + 1e-4).all()
 
 
+def test_depth_only_render_gives_the_full_renders_depth_and_alpha(small_cameras):
+    gmap = random_map(400, sh_degree=3, seed=5)
+    full = render_map(gmap, small_cameras)
+    depth = render_map(gmap, small_cameras, depth_only=True)
+    assert depth.rgb is None and depth.features is None
+    torch.testing.assert_close(depth.alpha, full.alpha, rtol=0, atol=1e-6)
+    hit = full.alpha > 1e-3
+    torch.testing.assert_close(depth.depth[hit], full.depth[hit], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="depth-only"):
+        render_map(random_map(10, n_features=2, seed=1), small_cameras, features=True, depth_only=True)
+
+
 def test_empty_and_culled_scene(small_cameras):
     gmap = random_map(5, seed=1)
     gmap.means += torch.tensor([0.0, 0.0, 100.0])  # far outside every view

@@ -198,7 +198,7 @@ def depth_agreement(source: GaussianMap, target: GaussianMap, T_target_source: S
     with torch.no_grad():
         dev = torch.device(device)
         on_dev = cams.to(dev)
-        a, b = (render_map(m.to(dev), on_dev) for m in (tgt, moved))
+        a, b = (render_map(m.to(dev), on_dev, depth_only=True) for m in (tgt, moved))
     da, db = a.depth[..., 0].cpu(), b.depth[..., 0].cpu()
     drawn_a, drawn_b = a.alpha[..., 0].cpu() > cfg.min_alpha, b.alpha[..., 0].cpu() > cfg.min_alpha
     both, either = drawn_a & drawn_b, drawn_a | drawn_b

@@ -15,8 +15,8 @@ Backend = Literal["auto", "gsplat", "torch"]
 
 @dataclass
 class RenderOutput:
-    rgb: Tensor
-    """[C, H, W, 3] colour composited over `backgrounds` (black when None)."""
+    rgb: Optional[Tensor]
+    """[C, H, W, 3] colour composited over `backgrounds` (black when None); None for a depth-only render."""
     depth: Tensor
     """[C, H, W, 1] expected camera-z depth Σwz / Σw (0 where nothing was hit)."""
     alpha: Tensor
@@ -74,6 +74,7 @@ def rasterize(
     near_plane: float = 0.01,
     far_plane: float = 1e10,
     backend: Backend = "auto",
+    depth_only: bool = False,
 ) -> RenderOutput:
     """Render Gaussians into C pinhole cameras (OpenCV axes).
 
@@ -83,7 +84,10 @@ def rasterize(
     features: optional [N, D] channels composited like colour; backgrounds: optional [C, 3].
     antialiased: scale opacities by the blur's density compensation (gsplat's "antialiased" mode).
     backend: "gsplat" (CUDA kernels), "torch" (pure torch, any device), "auto" (gsplat on CUDA).
+    depth_only: only depth and alpha (rgb None; no SH evaluated, one channel composited: the depth checks').
     """
+    if depth_only and (features is not None or backgrounds is not None):
+        raise ValueError("a depth-only render takes no features and no backgrounds")
     if backend == "auto":
         backend = "gsplat" if means.is_cuda else "torch"
     C = viewmats.shape[0]
@@ -98,7 +102,7 @@ def rasterize(
     if backend == "gsplat":
         return _rasterize_gsplat(
             means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree, features, backgrounds,
-            absgrad, antialiased, eps2d, near_plane, far_plane,
+            absgrad, antialiased, eps2d, near_plane, far_plane, depth_only,
         )
     if backend != "torch":
         raise ValueError(f"unknown backend {backend!r}: expected 'auto', 'gsplat' or 'torch'")
@@ -107,28 +111,30 @@ def rasterize(
         means, quats, scales, viewmats, Ks, width, height, eps2d, near_plane, far_plane, antialiased
     )
     cam_opacities = opacities.expand(C, -1) * comp if antialiased else opacities.expand(C, -1)
-    colors = _sh_colors(means, sh, sh_degree, viewmats)
+    colors = None if depth_only else _sh_colors(means, sh, sh_degree, viewmats)
     absgrad_buf = None
     if absgrad and means2d.requires_grad:
         absgrad_buf = torch.zeros_like(means2d, requires_grad=False)
         means2d.absgrad = absgrad_buf
     rgbs, depth_imgs, alphas, feats = [], [], [], []
     for c in range(C):
-        chans = [colors[c], depths[c, :, None]]
+        chans = [depths[c, :, None]] if depth_only else [colors[c], depths[c, :, None]]
         if features is not None:
             chans.append(features.to(means.dtype))
         img, acc = cpu.composite(
             means2d[c], conics[c], cam_opacities[c], torch.cat(chans, -1), depths[c], radii[c], width, height,
             means2d_absgrad=None if absgrad_buf is None else absgrad_buf[c],
         )
-        rgb = img[..., :3]
-        if backgrounds is not None:
-            rgb = rgb + (1 - acc) * backgrounds[c]
-        rgbs.append(rgb)
-        depth_imgs.append(img[..., 3:4] / acc.clamp_min(1e-10))
+        d = 0 if depth_only else 3  # the depth channel
+        if not depth_only:
+            rgb = img[..., :3]
+            if backgrounds is not None:
+                rgb = rgb + (1 - acc) * backgrounds[c]
+            rgbs.append(rgb)
+        depth_imgs.append(img[..., d:d + 1] / acc.clamp_min(1e-10))
         alphas.append(acc)
         if features is not None:
-            feats.append(img[..., 4:])
+            feats.append(img[..., d + 1:])
     info = {
         "means2d": means2d,
         "radii": radii,
@@ -143,7 +149,7 @@ def rasterize(
         "camera_ids": None,
     }
     return RenderOutput(
-        rgb=torch.stack(rgbs),
+        rgb=None if depth_only else torch.stack(rgbs),
         depth=torch.stack(depth_imgs),
         alpha=torch.stack(alphas),
         features=torch.stack(feats) if features is not None else None,
@@ -191,12 +197,14 @@ def blend_weights(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tenso
 
 def _rasterize_gsplat(
     means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree, features, backgrounds,
-    absgrad, antialiased, eps2d, near_plane, far_plane,
+    absgrad, antialiased, eps2d, near_plane, far_plane, depth_only=False,
 ) -> RenderOutput:
     from gsplat import rasterization
 
     D = 0 if features is None else features.shape[-1]
-    if features is None:
+    if depth_only:  # gsplat composites the depths in their place
+        colors, deg = opacities[:, None], None
+    elif features is None:
         colors, deg = sh, sh_degree
     else:
         # Colours must be precomputed to ride along with extra channels.
@@ -208,11 +216,11 @@ def _rasterize_gsplat(
     render, alpha, info = rasterization(
         means, quats, scales, opacities, colors, viewmats, Ks, width, height,
         near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, sh_degree=deg, packed=False,
-        absgrad=absgrad, backgrounds=bg, render_mode="RGB+ED",
+        absgrad=absgrad, backgrounds=bg, render_mode="ED" if depth_only else "RGB+ED",
         rasterize_mode="antialiased" if antialiased else "classic",
     )
     return RenderOutput(
-        rgb=render[..., :3],
+        rgb=None if depth_only else render[..., :3],
         depth=render[..., -1:],
         alpha=alpha,
         features=render[..., 3 : 3 + D] if D else None,
@@ -220,11 +228,13 @@ def _rasterize_gsplat(
     )
 
 
-def render_map(gmap, cameras, features: bool = False, backgrounds: Optional[Tensor] = None, backend: Backend = "auto") -> RenderOutput:
+def render_map(gmap, cameras, features: bool = False, backgrounds: Optional[Tensor] = None, backend: Backend = "auto",
+               depth_only: bool = False) -> RenderOutput:
     """Render a GaussianMap into PinholeCameras (convenience wrapper over `rasterize`)."""
     cams = cameras.to(gmap.device)
     feats = gmap.features.float() if (features and gmap.features is not None) else None
     return rasterize(
         gmap.means, gmap.quats, gmap.scales, gmap.opacities, gmap.sh, cams.viewmats, cams.K,
         cams.width, cams.height, sh_degree=gmap.sh_degree, features=feats, backgrounds=backgrounds, backend=backend,
+        depth_only=depth_only,
     )

@@ -44,7 +44,7 @@ def depth_buffers(gmap: GaussianMap, c2w: Tensor, K: Tensor, sizes: Tensor, max_
         Ki[1] *= bh / h
         cam = PinholeCameras(c2w[i:i + 1].float(), Ki[None].float(), bw, bh)
         with torch.no_grad():
-            out = render_map(gmap, cam.to(device))
+            out = render_map(gmap, cam.to(device), depth_only=True)
         d = out.depth[0, ..., 0].cpu()
         depths.append(torch.where(out.alpha[0, ..., 0].cpu() >= min_alpha, d, torch.full_like(d, float("inf"))))
         Ks.append(Ki)
