@@ -6,6 +6,7 @@
 # the repository root with .whl/ and .fox/ carried (scripts/build_device_wheels.sh builds both):
 #   STAGE=train bash scripts/device_real_pairs.sh     # the pair (gsplat's JIT build included)
 #   STAGE=register bash scripts/device_real_pairs.sh  # the benchmarks, on the same warm machine
+# PARITY=1 runs the GPU parity tests first (tests/test_gpu_parity.py, about 20 s once gsplat is built).
 # The machine's image lacks open3d: the semantic route alone. Results in $OUT (log.txt, *.json, *.md).
 set -o pipefail
 . "$(dirname "$0")/device_env.sh"
@@ -18,6 +19,7 @@ device_env || return 1
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python3 -c "import torch, gsplat; from gsplat.cuda._backend import _C; print('gsplat', gsplat.__version__, 'compiled', _C is not None)" 2>&1 | tail -1
 echo "gsplat ready at $(( $(date +%s) - T0 )) s"
+[ -n "${PARITY:-}" ] && python3 -m pytest -p no:cacheprovider tests/test_gpu_parity.py -q -o addopts="" 2>&1 | tail -4
 if [ "$STAGE" != register ]; then
   python3 scripts/make_fox_pairs.py --capture .fox --out "$PAIRS" --name heldout --holdout-every 10 --reuse --gpu \
     --steps "$STEPS" --triangulation-images images_4 --triangulation-max-side 480 --no-plain-ply 2>&1 |
