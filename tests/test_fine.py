@@ -195,6 +195,22 @@ def test_a_round_that_raises_the_geometric_cost_is_refused_without_rendering_it(
     assert res.rounds[0]["update_deg"] > 1.0  # round 1 found the residual: only the never-worse rule refused it
 
 
+@pytest.mark.parametrize("gain,refined", [(0.005, False), (0.0, True)])
+def test_a_refinement_must_lower_the_photometric_cost_by_the_margin(self_pair, monkeypatch, gain, refined):
+    source, target, T_true = self_pair
+    start = _perturbed(source, target, T_true, 3.0, 0.02)
+    calls = []
+
+    def flat_cost(a, b):  # each later estimate 0.1 % cheaper than the one before: a flat photometric cost
+        calls.append(1)
+        return 0.1 * (1 - 0.001 * (len(calls) - 1)), 1000
+
+    monkeypatch.setattr(F, "photometric_cost", flat_cost)
+    cfg = F.FineConfig(views=6, width=96, height=72, rounds=2, min_photometric_gain=gain)
+    res = F.refine(source, target, start, cfg)
+    assert res.refined is refined and (res.T_target_source is start) is not refined
+
+
 def test_fine_stage_keeps_a_transform_it_cannot_confirm(self_pair):
     source, target, T_true = self_pair
     wrong = _perturbed(source, target, T_true, 90.0, 0.0)
