@@ -195,17 +195,26 @@ def test_a_round_that_raises_the_geometric_cost_is_refused_without_rendering_it(
     assert res.rounds[0]["update_deg"] > 1.0  # round 1 found the residual: only the never-worse rule refused it
 
 
-@pytest.mark.parametrize("gain,refined", [(0.005, False), (0.0, True)])
-def test_a_refinement_must_lower_the_photometric_cost_by_the_margin(self_pair, monkeypatch, gain, refined):
+@pytest.mark.parametrize("gain,geometric_step,refined", [(0.005, 0.001, False), (0.0, 0.001, True),
+                                                         (0.005, -0.01, True)])
+def test_a_refinement_with_a_small_photometric_gain_must_lower_the_geometric_cost(self_pair, monkeypatch, gain,
+                                                                                geometric_step, refined):
+    from siren_ns.registration import polish
+
     source, target, T_true = self_pair
     start = _perturbed(source, target, T_true, 3.0, 0.02)
-    calls = []
+    photometric, geometric = [], []
 
-    def flat_cost(a, b):  # each later estimate 0.1 % cheaper than the one before: a flat photometric cost
-        calls.append(1)
-        return 0.1 * (1 - 0.001 * (len(calls) - 1)), 1000
+    def flat_cost(a, b):  # each later estimate 0.1 % cheaper than the one before
+        photometric.append(1)
+        return 0.1 * (1 - 0.001 * (len(photometric) - 1)), 1000
+
+    def geometric_cost(*args):  # rising within the tolerance (0.2 %), or falling
+        geometric.append(1)
+        return 1.0 + geometric_step * (len(geometric) - 1)
 
     monkeypatch.setattr(F, "photometric_cost", flat_cost)
+    monkeypatch.setattr(polish, "alignment_cost", geometric_cost)
     cfg = F.FineConfig(views=6, width=96, height=72, rounds=2, min_photometric_gain=gain)
     res = F.refine(source, target, start, cfg)
     assert res.refined is refined and (res.T_target_source is start) is not refined

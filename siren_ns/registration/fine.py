@@ -12,7 +12,7 @@ Correspondences come from dense optical flow (default), SIFT or XFeat + LighterG
   Sim(3) between the reconstructed camera centres of each map's renders.
 The poses stay fixed in the target frame over the rounds, so the costs are comparable between rounds. Never
 worse: a refinement replaces the coarse transform only if it lowers the photometric cost (the colour difference
-where both maps draw) by a margin and does not raise the geometric one (what the coarse stage's ICP lowered); a refined
+where both maps draw) and does not raise the geometric one (what the coarse stage's ICP lowered); a refined
 transform is then polished by ICP. The renders' agreement at the result (`render_agreement`) is the evidence
 the trust decision takes from this stage.
 """
@@ -117,12 +117,13 @@ class FineConfig:
     Two separately trained maps' centres never coincide, so that cost is flat near the truth: on the stock
     splatfacto fox pair a round that took the rotation error from 0.56° to 0.24° raised it by 0.04 %."""
     min_photometric_gain: float = 0.005
-    """...and must lower the photometric cost by at least this fraction of the coarse transform's: where both
-    costs are flat (they hardly tell the two apart) the renders' own bias decides, and the coarse stage's ICP
-    on the centres is the more precise. Measured (2026-12-23): real refinements of the held-out fox pair
-    (SIREN-NR's 0.94°, starts 1–10° or 2 % off: to 0.08–0.46°) lowered it by 1.9–22.5 % and the geometric
-    cost by 5.8–70 %; on a GPU-trained fox pair a round that took the coarse 0.086° to 0.224° lowered it by
-    0.09 % and raised the geometric cost by 0.18 %."""
+    """A refinement that lowers the photometric cost by less than this fraction of the coarse transform's must
+    lower the geometric cost too (`geometric_tolerance` is for clear photometric gains): where both costs are
+    flat the renders' own bias decides, and the coarse stage's ICP on the centres is the more precise.
+    Measured (2026-12-23): on a GPU-trained fox pair a round that took the coarse 0.086° to 0.224° lowered
+    the photometric cost by 0.09 % and raised the geometric one by 0.18 %; real refinements of the held-out
+    fox pair (SIREN-NR's 0.94°, starts 1–10° or 2 % off: to 0.08–0.46°) lowered them by 1.9–22.5 % and
+    5.8–70 %; on hard-plain seed 6 (0.905° → 0.275°) by 0.34 % and 0.77 %."""
     polish: PolishConfig = field(default_factory=PolishConfig)
     """Scaled ICP on the Gaussian centres, started from a refined transform."""
     rounds: int = 2
@@ -711,11 +712,13 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
             stop = f"converged in round {k + 1}"
             break
 
-    # Never worse: a refinement replaces the coarse transform only if it lowers the photometric cost (by a
-    # margin) and does not raise the geometric one (the objective the coarse stage's ICP polish minimised).
+    # Never worse: a refinement replaces the coarse transform only if it lowers the photometric cost and does
+    # not raise the geometric one (the objective the coarse stage's ICP polish minimised; lowers it, unless
+    # the photometric gain is clear).
     cost_before, gcost_before, _, _ = estimates[0]
+    clear = lambda e: e[0] < cost_before * (1 - cfg.min_photometric_gain)  # noqa: E731
     better = [e for e in estimates[1:]
-              if e[0] < cost_before * (1 - cfg.min_photometric_gain) and not raised(e[1], gcost_before)]
+              if e[0] < cost_before and (not raised(e[1], gcost_before) if clear(e) else e[1] < gcost_before)]
     best_cost, best_gcost, best_T, s_render = min(better, key=lambda e: e[0]) if better else estimates[0]
     if best_T is not T_coarse and cfg.polish.enabled:
         # ICP on the centres, started at the renders' optimum, can be point-accurate; but two separately trained
