@@ -1,0 +1,29 @@
+"""Every script in scripts/ imports: a benchmark whose import broke (a renamed helper) fails here, not when
+someone next runs it. Importing runs no benchmark (each script's work is under `if __name__ == "__main__"`)."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPTS = sorted((Path(__file__).resolve().parents[1] / "scripts").glob("*.py"))
+
+
+@pytest.mark.parametrize("path", SCRIPTS, ids=[p.name for p in SCRIPTS])
+def test_script_imports(path, monkeypatch):
+    monkeypatch.syspath_prepend(str(path.parent))
+    name = f"_script_{path.stem}"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, name, module)  # dataclasses look their module up there
+    env = dict(os.environ)
+    try:
+        spec.loader.exec_module(module)
+    finally:  # a script may set variables for its own process (train_splatfacto_cpu.py: TORCHDYNAMO_DISABLE)
+        for key in set(os.environ) - set(env):
+            del os.environ[key]
+        os.environ.update(env)
