@@ -53,16 +53,13 @@ def _pairs(args) -> list[tuple[str, object, object, Sim3, tuple]]:
             p = make_registration_pair(SUITES[suite](seed))
             out.append((f"{suite}-{seed}", p.source, p.target, p.T_target_source, (None, None)))
     for folder in args.fox:
-        from siren_ns.bench.fox_pairs import read_pair
+        from siren_ns.bench.fox_pairs import read_pair, training_cameras
         from siren_ns.io import read_map
         from siren_ns.geometry.frames import in_model_frames
 
         pair = read_pair(folder)
-        from siren_ns.io.training_cameras import map_training_cameras
-
         s, t = read_map(pair.source_config), read_map(pair.target_config)
-        cams = (None, None) if args.planned_views else tuple(
-            map_training_cameras(c)[0] for c in (pair.source_config, pair.target_config))
+        cams = (None, None) if args.planned_views else training_cameras(pair)
         out.append((f"fox-{Path(folder).name}", s, t, in_model_frames(pair.T_target_source, s.extra, t.extra), cams))
     return out
 

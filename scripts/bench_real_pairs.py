@@ -33,12 +33,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from siren_ns.bench.fox_pairs import read_pair  # noqa: E402
+from siren_ns.bench.fox_pairs import read_pair, training_cameras  # noqa: E402
 from siren_ns.geometry import metrics  # noqa: E402
 from siren_ns.geometry.sh_rotation import sh_to_rgb  # noqa: E402
 from siren_ns.io import read_map  # noqa: E402
 from siren_ns.io.atomic import write_text_atomic  # noqa: E402
-from siren_ns.io.training_cameras import map_training_cameras  # noqa: E402
 from siren_ns.geometry.sim3 import Sim3  # noqa: E402
 from siren_ns.registration.fine import FineConfig  # noqa: E402
 from siren_ns.geometry.frames import in_model_frames  # noqa: E402
@@ -79,11 +78,8 @@ def run_pair(path: Path, methods: tuple[str, ...] = (), open3d: bool = True, dev
              cameras: bool = True) -> list[dict]:
     pair = read_pair(path)
     source, target = read_map(pair.source_config), read_map(pair.target_config)
-    # The runs' training cameras, as ns-siren-register reads them (the fine stage renders at them); a plain .ply
-    # brings none.
-    cams = lambda p: map_training_cameras(p)[0] if cameras and p is not None else None  # noqa: E731
-    training = {False: (cams(pair.source_config), cams(pair.target_config)),
-                True: (cams(pair.source_plain_ply), cams(pair.target_config))}
+    # The runs' training cameras (the fine stage renders at them): for the baked rows and the lifted ones.
+    training = {plain: training_cameras(pair, plain) if cameras else (None, None) for plain in (False, True)}
     T_true = in_model_frames(pair.T_target_source, source.extra, target.extra)
     rows = []
     lifted: dict[str, tuple] = {}  # a lifted map and its lifting seconds, lifted once for all rows

@@ -21,3 +21,21 @@ device_env() {
     printf 'def bucket_fps_kdline_sampling(*a, **k):\n    raise RuntimeError("fpsample stub")\n' > /tmp/site/fpsample/__init__.py
   fi
 }
+
+# The GPU's name and gsplat's JIT build (minutes on a fresh machine, cached in .torch_ext/), timed from $T0.
+gpu_ready() {
+  nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+  python3 -c "import torch, gsplat; from gsplat.cuda._backend import _C; print('gsplat', gsplat.__version__, 'torch', torch.__version__, 'compiled', _C is not None)" 2>&1 | tail -1
+  echo "gsplat ready at $(( $(date +%s) - T0 )) s"
+}
+
+# A held-out fox pair trained on the GPU (scripts/make_fox_pairs.py --gpu at images_4) into $1/heldout, reused
+# when already there; $2: training steps; further arguments go to make_fox_pairs.py. Copies pair.json to $OUT.
+train_heldout_fox_pair() {
+  local dir=$1 steps=$2; shift 2
+  python3 scripts/make_fox_pairs.py --capture .fox --out "$dir" --name heldout --holdout-every 10 --reuse --gpu \
+    --steps "$steps" --triangulation-images images_4 --triangulation-max-side 480 --no-plain-ply "$@" 2>&1 |
+    grep --line-buffered -v "^I20\|it/s\]"
+  cp "$dir"/heldout/pair.json "$OUT/" 2>/dev/null
+  echo "pair trained at $(( $(date +%s) - T0 )) s"
+}

@@ -19,14 +19,8 @@ STEPS=${STEPS:-2000} FT_ITERS=${FT_ITERS:-4000} FT_SAVE=${FT_SAVE:-1000} STAGE=$
 FOX=$PWD/bench_out/device_fox
 main() {
 device_env || return 1
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-python3 -c "import torch, gsplat; from gsplat.cuda._backend import _C; print('gsplat', gsplat.__version__, 'torch', torch.__version__, 'compiled', _C is not None)" 2>&1 | tail -1
-echo "gsplat ready at $(( $(date +%s) - T0 )) s"
-python3 scripts/make_fox_pairs.py --capture .fox --out "$FOX" --name heldout --holdout-every 10 --reference-run \
-  --reuse --gpu --steps "$STEPS" --triangulation-images images_4 --triangulation-max-side 480 --no-plain-ply 2>&1 |
-  grep --line-buffered -v "^I20\|it/s\]"
-cp "$FOX"/heldout/pair.json "$OUT/" 2>/dev/null
-echo "pair trained at $(( $(date +%s) - T0 )) s"
+gpu_ready
+train_heldout_fox_pair "$FOX" "$STEPS" --reference-run
 [ "$STAGE" = train ] && return 0
 reg="--force"
 python3 -c "import open3d" 2>/dev/null || reg="--force --coarse.route semantic"

@@ -16,17 +16,9 @@ STEPS=${STEPS:-3000} STAGE=${STAGE:-all}
 PAIRS=$PWD/bench_out/device_pairs
 main() {
 device_env || return 1
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-python3 -c "import torch, gsplat; from gsplat.cuda._backend import _C; print('gsplat', gsplat.__version__, 'compiled', _C is not None)" 2>&1 | tail -1
-echo "gsplat ready at $(( $(date +%s) - T0 )) s"
+gpu_ready
 [ -n "${PARITY:-}" ] && python3 -m pytest -p no:cacheprovider tests/test_gpu_parity.py -q -o addopts="" 2>&1 | tail -4
-if [ "$STAGE" != register ]; then
-  python3 scripts/make_fox_pairs.py --capture .fox --out "$PAIRS" --name heldout --holdout-every 10 --reuse --gpu \
-    --steps "$STEPS" --triangulation-images images_4 --triangulation-max-side 480 --no-plain-ply 2>&1 |
-    grep --line-buffered -v "^I20\|it/s\]"
-  cp "$PAIRS"/heldout/pair.json "$OUT/" 2>/dev/null
-  echo "pair trained at $(( $(date +%s) - T0 )) s"
-fi
+[ "$STAGE" != register ] && train_heldout_fox_pair "$PAIRS" "$STEPS"
 [ "$STAGE" = train ] && return 0
 python3 scripts/bench_real_pairs.py "$PAIRS"/heldout --device cuda --no-open3d \
   --methods semantic "semantic + fine" --json "$OUT/real_pairs_gpu.json" \

@@ -12,9 +12,7 @@ T0=$(date +%s)
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 main() {
 device_env || return 1
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-python3 -c "import torch, gsplat; from gsplat.cuda._backend import _C; print('gsplat', gsplat.__version__, 'torch', torch.__version__, 'compiled', _C is not None)" 2>&1 | tail -1
-echo "gsplat ready at $(( $(date +%s) - T0 )) s"
+gpu_ready
 extra=() bench_route=()
 for m in open3d pycolmap cv2 scipy; do
   python3 -c "import $m" 2>/dev/null && echo "have $m" || { echo "missing $m"; missing="$missing $m"; }

@@ -323,6 +323,15 @@ def read_pair(path: Path) -> FoxPair:
         raise FoxPairError(f"{path}: not a pair.json written by build_pair ({type(e).__name__}: {e})") from None
 
 
+def training_cameras(pair: FoxPair, plain_source: bool = False) -> tuple:
+    """(source's, target's) training cameras, as ns-siren-register reads them for the pair's runs (None where a
+    map has none: the plain .ply brings none). plain_source: the source as its plain .ply."""
+    from siren_ns.io.training_cameras import map_training_cameras
+
+    source = pair.source_plain_ply if plain_source else pair.source_config
+    return (None if source is None else map_training_cameras(source)[0]), map_training_cameras(pair.target_config)[0]
+
+
 def score(T_est: Sim3, pair: FoxPair) -> dict:
     """RE (°), TE (% of the target's robust extent, over the source map's Gaussians), SE (%) of an estimate
     of T_target_source between the runs' data frames."""
