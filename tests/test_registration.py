@@ -15,9 +15,11 @@ from siren_ns.geometry.quaternions import quat_to_rotmat
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration.closed_form import SIGNED_PERMUTATIONS, resolve_axis_labels, solve_sim3
 from siren_ns.registration.fuse import FuseConfig, fuse
+from siren_ns.registration.extract import ExtractConfig, match_subset
 from siren_ns.registration.match import MatchConfig, match
 from siren_ns.registration import pipeline as P
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair
+from siren_ns.registration.polish import PolishConfig
 from siren_ns.registration.ransac import RansacConfig, ransac_sim3
 from siren_ns.registration.similarity import crowd, mutual_top_k, top_k_grouped
 
@@ -604,3 +606,44 @@ def test_a_contest_won_by_a_route_refused_before_its_depth_check_reports_every_d
     for key in ("depth_agreement", "depth_pixels", "depth_views", "depth_shared_coverage", "inlier_thickness"):
         assert key in won.support, key
     assert won.support["depth_agreement"] >= 0.7
+
+
+def test_matching_runs_on_a_subset_and_the_polish_on_every_candidate(monkeypatch):
+    pair = _small("easy", 1)
+    polished = []
+    real = P.polish_icp
+    monkeypatch.setattr(P, "polish_icp", lambda src, *a, **k: polished.append(len(src)) or real(src, *a, **k))
+    cfg = CoarseConfig(route="semantic", extract=dataclasses.replace(ExtractConfig(), match_gaussians=5000))
+    res = register_pair(pair.source, pair.target, cfg)
+    assert res.trusted, res.reason
+    assert res.counts["selected"]["source"] <= 0.4 * 5000 + 1 and res.counts["selected"]["target"] <= 0.4 * 5000 + 1
+    assert polished and all(n == res.counts["filtered"]["source"] > 5000 for n in polished)
+    assert _errors(res, pair)[0] < 0.5
+
+
+def test_match_subset_is_seeded_sorted_and_within_the_candidates():
+    idx = torch.arange(0, 30_000, 3)
+    cfg = dataclasses.replace(ExtractConfig(), match_gaussians=1000)
+    a = match_subset(idx, cfg, torch.Generator().manual_seed(0))
+    assert len(a) == 1000 and torch.isin(a, idx).all() and (a.diff() > 0).all()
+    assert torch.equal(a, match_subset(idx, cfg, torch.Generator().manual_seed(0)))
+    assert torch.equal(match_subset(idx[:900], cfg, torch.Generator()), idx[:900])
+
+
+def test_a_route_landing_on_a_trusted_result_is_neither_polished_nor_checked_again(monkeypatch):
+    pair = _small("easy", 1)
+    polished = []
+    real = P.polish_icp
+    monkeypatch.setattr(P, "polish_icp", lambda *a, **k: polished.append(1) or real(*a, **k))
+    res = register_pair(pair.source, pair.target, CoarseConfig())
+    sem, geo = res.routes["semantic"], res.routes["geometric"]
+    assert sem["trusted"] and res.route == "semantic"
+    assert "pose of the semantic route's trusted result" in geo["reason"] and not geo["trusted"]
+    assert "depth_agreement" not in geo["support"] and geo["support"]["inlier_fraction"] > 0
+    R = lambda r: torch.tensor(r["T_target_source"]["rotation"], dtype=torch.float64)  # noqa: E731
+    assert rotation_error_deg(R(sem), R(geo)) < CoarseConfig().ransac.distinct_deg
+    runner_ups = sum("runner-up" in c["label"] for c in res.support.get("contest", []))  # polished in the contest
+    assert len(polished) == 1 + runner_ups
+    # Each route draws from its own stream: the geometric route alone, unpolished, solves the same transform.
+    alone = register_pair(pair.source, pair.target, CoarseConfig(route="geometric", polish=PolishConfig(enabled=False)))
+    assert torch.equal(R(alone.routes["geometric"]), R(geo))

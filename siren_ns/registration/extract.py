@@ -20,7 +20,11 @@ class ExtractConfig:
     max_scale_percentile: float = 98.0
     """Gaussians whose largest axis is above this percentile of the map's are left out (huge blobs)."""
     max_gaussians: int = 30_000
-    """At most this many Gaussians per map after the filters (a seeded random subset); bounds the time."""
+    """At most this many Gaussians per map after the filters (a seeded random subset); bounds the time of the
+    polish and of the geometric route."""
+    match_gaussians: int = 15_000
+    """At most this many of them (a seeded random subset) take part in the feature similarity pass, the selection
+    and the matching, whose time grows with the product of the two maps' counts; the polish refines on all."""
     queries: tuple[str, ...] = ()
     """Text queries (needs an encoder with a text tower): keep Gaussians relevant to any of them."""
     query_threshold: float = 0.55
@@ -59,6 +63,13 @@ def prefilter(gmap: GaussianMap, cfg: ExtractConfig, generator: torch.Generator)
     if len(idx) > cfg.max_gaussians:
         idx = idx[torch.randperm(len(idx), generator=generator)[:cfg.max_gaussians]].sort().values
     return idx
+
+
+def match_subset(idx: Tensor, cfg: ExtractConfig, generator: torch.Generator) -> Tensor:
+    """At most `match_gaussians` of the candidate indices `idx` [n] (a seeded random subset, in order)."""
+    if len(idx) <= cfg.match_gaussians:
+        return idx
+    return idx[torch.randperm(len(idx), generator=generator)[:cfg.match_gaussians].sort().values]
 
 
 def _auto_pick(a: Tensor, b: Tensor, a_to_b: TopK, cfg: ExtractConfig, g: torch.Generator) -> Tensor:

@@ -16,7 +16,7 @@ from siren_ns.geometry.metrics import rotation_error_deg
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration.closed_form import covariance_factors, resolve_axis_labels, solve_sim3
 from siren_ns.registration.contest import Candidate, ContestConfig, decide, same_pose, valid
-from siren_ns.registration.extract import ExtractConfig, prefilter, select_gaussians
+from siren_ns.registration.extract import ExtractConfig, match_subset, prefilter, select_gaussians
 from siren_ns.registration.geometric import GeometricConfig, describe
 from siren_ns.registration.match import MatchConfig, fpfh_descriptors, match
 from siren_ns.registration.polish import PolishConfig, polish_icp
@@ -182,8 +182,8 @@ def _top_k(fs: Tensor, ft: Tensor, cfg: CoarseConfig) -> tuple[TopK, TopK]:
     return tuple(TopK(t.sims.cpu(), t.idx.cpu()) for t in lists)
 
 
-def _semantic(source, target, cand_s, cand_t, cfg, g, relevancy) -> tuple[_Correspondences, Tensor, Tensor, str]:
-    """Semantic correspondences between the candidates. -> (pairs, unit features fs [n, D], ft [m, D], rule)"""
+def _semantic(source, target, cand_s, cand_t, cfg, g, relevancy) -> tuple[_Correspondences, str]:
+    """Semantic correspondences between the candidates (`match_subset`'s rows). -> (pairs, rule)"""
     fs, ft = normalise_features(source.features[cand_s], target.features[cand_t])
     if fs.norm(dim=-1).max() < 0.5 or ft.norm(dim=-1).max() < 0.5:
         raise RegistrationError("the maps' features are all identical: they carry nothing to match")
@@ -210,7 +210,7 @@ def _semantic(source, target, cand_s, cand_t, cfg, g, relevancy) -> tuple[_Corre
     if cfg.covariance_weight > 0:
         pairs.Hp = covariance_factors(source.quats[si], source.log_scales[si])
         pairs.Hq = covariance_factors(target.quats[ti], target.log_scales[ti])
-    return pairs, fs, ft, sel.rule
+    return pairs, sel.rule
 
 
 def _geometric(source, target, cand_s, cand_t, cfg, g) -> _Correspondences:
@@ -347,7 +347,10 @@ def _polish(source, target, cand_s, cand_t, T: Sim3, ext_t: float, cfg: CoarseCo
     return polish_icp(on(source.means[cand_s]), on(target.means[cand_t]), T, ext_t, cfg.polish, on(fs), on(ft))
 
 
-def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, progress, seen=None) -> RouteResult:
+def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, progress, seen=None,
+               trusted_before: RouteResult | None = None) -> RouteResult:
+    """trusted_before: an earlier route's trusted result; a solve that lands on its pose is neither polished nor
+    checked again (it would only repeat that result's checks)."""
     t0 = time.perf_counter()
     ext_s, ext_t = source.robust_extent(), target.robust_extent()
     counts = dict(pairs.counts)
@@ -359,6 +362,12 @@ def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, prog
     if T is None or not _valid(T):
         return RouteResult(name, None, False, "every hypothesis was degenerate (zero scale or collinear points)",
                            counts, stats, time.perf_counter() - t0)
+    centre = source.means[cand_s].double().mean(0)
+    if trusted_before is not None and same_pose(T, trusted_before.T_target_source, centre, ext_t,
+                                                cfg.ransac.distinct_deg, cfg.contest):
+        counts["inlier_pairs"] = int(_support_stats(pairs, T, ext_t, cfg, stats).sum())
+        return RouteResult(name, T, False, f"the pose of the {trusted_before.route} route's trusted result (not "
+                           "polished or checked again)", counts, stats, time.perf_counter() - t0, runner_up)
     if cfg.polish.enabled:
         progress(f"{name} route: polishing with scaled ICP")
         with_f = cfg.polish.use_features and cfg.match.fpfh_weight == 0 and fs is not None
@@ -482,6 +491,9 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
         raise RegistrationError(f"feature widths differ: source {source.features.shape[1]}, target "
                                 f"{target.features.shape[1]} (were both maps made with one encoder?)")
     g = torch.Generator().manual_seed(cfg.seed)
+    # Each route draws from its own stream: its result does not depend on which routes ran before it.
+    streams = {name: torch.Generator().manual_seed(cfg.seed + 7919 * (k + 1))
+               for k, name in enumerate(("semantic", "geometric", "union"))}
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
     (source, c_s), (target, c_t) = source.to("cpu").centred(), target.to("cpu").centred()
@@ -507,7 +519,10 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
     if cfg.route in ("auto", "semantic") and have_features:
         progress("matching semantic features")
         try:
-            sets["semantic"], fs, ft, rule = _semantic(source, target, cand_s, cand_t, cfg, g, relevancy)
+            gs = streams["semantic"]
+            sets["semantic"], rule = _semantic(source, target, match_subset(cand_s, cfg.extract, gs),
+                                               match_subset(cand_t, cfg.extract, gs), cfg, gs, relevancy)
+            fs, ft = normalise_features(source.features[cand_s], target.features[cand_t])  # the polish's weights
         except RegistrationError as e:
             if cfg.route == "semantic" or cfg.extract.queries:
                 raise
@@ -516,17 +531,19 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
     if cfg.route in ("auto", "geometric"):
         t1 = time.perf_counter()
         progress("describing the geometry (FPFH)")
-        sets["geometric"] = _geometric(source, target, cand_s, cand_t, cfg, g)
+        sets["geometric"] = _geometric(source, target, cand_s, cand_t, cfg, streams["geometric"])
         seconds["geometric_match"] = time.perf_counter() - t1
     results = {}
     for name, pairs in sets.items():
-        results[name] = _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, progress, seen)
+        before = next((r for r in results.values() if r.trusted), None)
+        results[name] = _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, streams[name],
+                                   progress, seen, before)
         seconds[name] = results[name].seconds
     if len(sets) == 2 and not any(r.trusted for r in results.values()):
         # Neither route alone is trusted: pooled, their correspondences may be.
         sets["union"] = _union(sets["semantic"], sets["geometric"])
-        results["union"] = _run_route("union", sets["union"], source, target, cand_s, cand_t, fs, ft, cfg, g,
-                                      progress, seen)
+        results["union"] = _run_route("union", sets["union"], source, target, cand_s, cand_t, fs, ft, cfg,
+                                      streams["union"], progress, seen)
         seconds["union"] = results["union"].seconds
     if semantic_error:
         results["semantic"] = RouteResult("semantic", None, False, semantic_error)
