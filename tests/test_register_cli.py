@@ -82,12 +82,19 @@ def test_two_maps_register_fuse_and_write_everything(maps, tmp_path):
     assert _digest(root / "b.ply") == before  # inputs untouched
 
 
-def test_several_maps_each_registered_to_the_first(maps, tmp_path):
+def test_several_maps_each_registered_to_the_first(maps, tmp_path, monkeypatch):
+    from siren_ns.registration import verify
+
     root, pair = maps
     T_c_b = Sim3.random(torch.Generator().manual_seed(5), scale_range=(0.5, 2.0), max_translation=30.0)
     write_ply(pair.source.transformed(T_c_b), tmp_path / "c.ply")
+    rendered = []
+    real = verify.seen_space
+    monkeypatch.setattr(verify, "seen_space", lambda m, *a, **k: rendered.append(len(m)) or real(m, *a, **k))
     doc = run(_semantic_cfg(tmp_path / "out", maps=(root / "a.ply", root / "b.ply", tmp_path / "c.ply")))
     assert len(doc["pairs"]) == 2
+    # the reference's free-space renders are made once: one per source, one for the reference
+    assert len(rendered) == 3 and all("free_space_violations" in p["support"] for p in doc["pairs"])
     T_ab = Sim3.from_dict(doc["pairs"][0]["T_target_source"])
     T_ac = Sim3.from_dict(doc["pairs"][1]["T_target_source"])
     assert rotation_error_deg(T_ab.R, pair.T_target_source.R) < 1.0

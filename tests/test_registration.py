@@ -647,3 +647,19 @@ def test_a_route_landing_on_a_trusted_result_is_neither_polished_nor_checked_aga
     # Each route draws from its own stream: the geometric route alone, unpolished, solves the same transform.
     alone = register_pair(pair.source, pair.target, CoarseConfig(route="geometric", polish=PolishConfig(enabled=False)))
     assert torch.equal(R(alone.routes["geometric"]), R(geo))
+
+
+def test_a_target_s_free_space_renders_are_reused_with_the_same_figures(monkeypatch):
+    from siren_ns.registration import verify
+
+    pair = _small("easy", 1)
+    rendered = []
+    real = verify.seen_space
+    monkeypatch.setattr(verify, "seen_space", lambda m, *a, **k: rendered.append(len(m)) or real(m, *a, **k))
+    seen: dict = {}
+    first = register_pair(pair.source, pair.target, CoarseConfig(route="semantic"), seen=seen)
+    assert len(rendered) == 2 and set(seen) == {"source", "target"}
+    again = register_pair(pair.source, pair.target, CoarseConfig(route="semantic"), seen={"target": seen["target"]})
+    assert len(rendered) == 3  # the source's alone
+    assert again.support["free_space_violations"] == first.support["free_space_violations"]
+    assert torch.equal(again.T_target_source.R, first.T_target_source.R)

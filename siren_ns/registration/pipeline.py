@@ -471,14 +471,17 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
 
 def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
                   progress: Callable[[str], None] = lambda stage: None, relevancy=None,
-                  fine: "FineConfig | None" = None, training: tuple = (None, None)) -> RegistrationResult:
+                  fine: "FineConfig | None" = None, training: tuple = (None, None),
+                  seen: dict | None = None) -> RegistrationResult:
     """T_target_source for two maps, no initial guess. The semantic route needs per-Gaussian features of one
     encoder in both maps; `auto` falls back to the geometric route alone when they have none.
 
     fine: when given, the fine photometric stage refines the winning route's transform, and the trust decision
     is taken again on the refined transform (same support and depth checks), which the fine stage must also
     confirm (its renders agree). training: the (source's, target's) `TrainingCameras` in their maps' frames, or
-    None each: the fine stage renders at them (`FineConfig.views_from`)."""
+    None each: the fine stage renders at them (`FineConfig.views_from`). seen: each map's free-space renders
+    (`verify.free_space_violations`' dict), filled here; its 'target' entry, kept from a registration against
+    the same target map with the same config, is reused (several maps registered to one reference)."""
     for name, m in (("source", source), ("target", target)):
         why = unusable_reason(m)
         if why:
@@ -511,7 +514,7 @@ def register_pair(source: GaussianMap, target: GaussianMap, cfg: CoarseConfig,
                 f"size filters (at least {MIN_GAUSSIANS} needed; is the map trained?)")
 
     sets: dict[str, _Correspondences] = {}
-    seen: dict = {}  # each map's free-space renders, for every transform checked below
+    seen = {} if seen is None else seen  # each map's free-space renders, for every transform checked below
     fs = ft = None
     geometric_rule = "geometric: FPFH of the voxel-thinned centres, automatic selection"
     rule = geometric_rule
