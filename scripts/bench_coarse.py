@@ -9,6 +9,7 @@ is reported apart), the geometric route and Open3D use the geometry alone.
 
     .venv/bin/python scripts/bench_coarse.py --seeds 20 --json bench_out/coarse.json --markdown bench_out/coarse.md
     .venv/bin/python scripts/bench_coarse.py --seeds 2 --methods SIREN-R open3d-classical-pipeline
+    .venv/bin/python scripts/bench_coarse.py --suites hard-plain --seeds 10 --streams 3 --methods "auto (default)"
 
 Metrics (docs: shared/DESIGN.md, "Evaluation protocol"):
   RE  geodesic rotation error, degrees;
@@ -144,6 +145,10 @@ def lifted_pair(pair):
     return dataclasses.replace(pair, source=maps[0], target=maps[1]), time.perf_counter() - t0
 
 
+STREAM_STRIDE = 1000
+"""Stream k of a pair of scene seed s registers with `CoarseConfig.seed` = s + k·STREAM_STRIDE."""
+
+
 def run_ours(name: str, pair, seed: int) -> dict:
     cfg = dataclasses.replace(OURS[name], seed=seed)
     t0 = time.perf_counter()
@@ -267,6 +272,8 @@ def suite_table(suite: str, methods: list[str], aggs: dict[str, dict]) -> str:
 
 def header(info: dict, args, seeds: list[int], methods: list[str]) -> str:
     dirty = " (uncommitted changes)" if info.get("git_dirty") else ""
+    k = args.streams
+    streams = f"; {k} streams per pair, seed + {STREAM_STRIDE}·k for k < {k}" if k > 1 else ""
     return "\n".join([
         "## Coarse registration benchmark (`scripts/bench_coarse.py`)", "",
         f"Machine: {info['cpu_model']}, {info['cpu_count']} CPU cores (os.cpu_count), torch threads "
@@ -274,8 +281,8 @@ def header(info: dict, args, seeds: list[int], methods: list[str]) -> str:
         f"commit {(info.get('git_commit') or '?')[:10]}{dirty}.",
         f"Settings: seeds {seeds[0]}..{seeds[-1]} ({len(seeds)} per suite), suites {', '.join(args.suites)}, "
         f"scene n_gaussians {args.n_gaussians or 'suite default'}; ours: `register_pair` with CoarseConfig defaults "
-        f"(seed = scene seed); Open3D: all Gaussian centres + SH-DC colours of each map (floaters included, no "
-        f"opacity filter), seeded subsample to ≤ {args.max_points} points per cloud.",
+        f"(seed = scene seed{streams}); Open3D: all Gaussian centres + SH-DC colours of each map (floaters "
+        f"included, no opacity filter), seeded subsample to ≤ {args.max_points} points per cloud.",
         f"Metrics: RE geodesic rotation error; TE RMS over the source's overlap Gaussians of ‖T̂x − Tx‖ / target "
         f"robust extent; SE |ŝ/s − 1|; success = RE < {RE_MAX_DEG:g}° and TE < {TE_MAX_PCT:g} %; medians over all "
         f"runs, a failed run (error/refusal) counted as ∞; time = wall time of the method (ours: "
@@ -319,6 +326,9 @@ def parse_args(argv=None):
     p.add_argument("--suites", nargs="+", default=list(SUITES), choices=list(SUITES) + [s + PLAIN for s in SUITES])
     p.add_argument("--seeds", type=int, default=20, help="number of seeds per suite")
     p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--streams", type=int, default=1,
+                   help="register each pair this many times, CoarseConfig.seed = seed + STREAM_STRIDE·k: on pairs "
+                        "whose RANSAC draws decide the outcome, one stream per seed says little")
     p.add_argument("--methods", nargs="+", default=list(ALL_METHODS), choices=list(ALL_METHODS), metavar="METHOD",
                    help=f"subset of: {', '.join(ALL_METHODS)}")
     p.add_argument("--n-gaussians", type=int, default=None, help="override scene.n_gaussians (smaller, faster scenes)")
@@ -369,6 +379,7 @@ def main(argv=None) -> dict:
                       settings={"suites": args.suites, "seeds": seeds, "methods": methods,
                                 "n_gaussians": args.n_gaussians, "max_points": args.max_points,
                                 "refusal_seeds": n_ref, "refusal_method": args.refusal_method,
+                                "streams": args.streams,
                                 "success": {"re_deg_lt": RE_MAX_DEG, "te_pct_lt": TE_MAX_PCT}},
                       aggregates=aggs, runs=rows, refusals=refusals, markdown="\n".join(md))
         if args.json is not None:
@@ -410,10 +421,11 @@ def main(argv=None) -> dict:
                         print(f"[{suite} seed {seed:2d}] lifted xfeat features onto both maps in {lifted[1]:.1f}s",
                               flush=True)
                     run_on, lift_s = lifted
-                row = run_ours(m, run_on, seed)
-                row["lift_seconds"] = lift_s
-                rows.append({"suite": suite, "seed": seed, "method": m, **row})
-                log(suite, seed, m, row)
+                for k in range(args.streams):
+                    row = run_ours(m, run_on, seed + STREAM_STRIDE * k)
+                    row["lift_seconds"] = lift_s
+                    rows.append({"suite": suite, "seed": seed, "stream": k, "method": m, **row})
+                    log(suite, seed, m, row, f"  stream {k}" if args.streams > 1 else "")
             if o3d_names:
                 for m, row in run_baselines(o3d_names, pair, seed, args.max_points).items():
                     rows.append({"suite": suite, "seed": seed, "method": m, **row})

@@ -42,3 +42,16 @@ def test_bench_coarse_smoke(tmp_path):
     assert agg["runs"] == 1 and agg["successes"] == 1
     md = out_md.read_text()
     assert "| SIREN-R |" in md and "| open3d-classical-pipeline |" in md and "CPU cores" in md
+
+
+def test_bench_coarse_streams_register_each_pair_with_several_seeds(tmp_path, monkeypatch):
+    bench = _load()
+    used = []
+    real = bench.run_ours
+    monkeypatch.setattr(bench, "run_ours", lambda name, pair, seed: used.append(seed) or real(name, pair, seed))
+    result = bench.main(["--suites", "easy", "--seeds", "1", "--n-gaussians", "8000", "--refusal-seeds", "0",
+                         "--methods", "SIREN-R", "--streams", "2", "--json", str(tmp_path / "c.json")])
+    runs = result["runs"]
+    assert [(r["seed"], r["stream"]) for r in runs] == [(0, 0), (0, 1)] and used == [0, bench.STREAM_STRIDE]
+    assert result["aggregates"]["easy"]["SIREN-R"]["runs"] == 2 and result["settings"]["streams"] == 2
+    assert "2 streams per pair" in result["markdown"]
