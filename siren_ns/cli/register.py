@@ -306,15 +306,14 @@ def run(cfg: RegisterConfig, console: Optional[Console] = None) -> dict:
     relevancy = _relevancy_fn(maps[0].encoder, cfg.queries) if cfg.queries else None
 
     target, results = regions[0], []
-    target_seen: dict = {}  # the reference's free-space renders, made once for every map registered to it
+    seen: dict = {}  # the maps' free-space renders: the reference's ('target') serve every map registered to it
     for path, source, (cams, _) in zip(paths[1:], regions[1:], training[1:]):
         with console.status(f"{path.name} → {paths[0].name}") as st:
             try:
-                seen = dict(target_seen)
+                seen.pop("source", None)
                 res = register_pair(source, target, coarse, lambda stage: st.update(f"{path.name} → {paths[0].name}: {stage}"),
                                     relevancy, replace(cfg.fine_stage, device=cfg.device) if cfg.fine else None,
                                     (cams, training[0][0]), seen)
-                target_seen = {k: v for k, v in seen.items() if k == "target"}
             except RegistrationError as e:
                 raise RegisterError(f"{path} → {paths[0]}: {e}; nothing was written") from None
         for name, r in res.routes.items():

@@ -347,6 +347,12 @@ def _polish(source, target, cand_s, cand_t, T: Sim3, ext_t: float, cfg: CoarseCo
     return polish_icp(on(source.means[cand_s]), on(target.means[cand_t]), T, ext_t, cfg.polish, on(fs), on(ft))
 
 
+def _one_pose(source, cand_s, ext_t: float, cfg: CoarseConfig) -> Callable[[Sim3, Sim3], bool]:
+    """`contest.same_pose` judged at the source candidates' centre (where two results must agree)."""
+    centre = source.means[cand_s].double().mean(0)
+    return lambda A, B: same_pose(A, B, centre, ext_t, cfg.ransac.distinct_deg, cfg.contest)
+
+
 def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, progress, seen=None,
                trusted_before: RouteResult | None = None) -> RouteResult:
     """trusted_before: an earlier route's trusted result; a solve that lands on its pose is neither polished nor
@@ -362,9 +368,7 @@ def _run_route(name, pairs, source, target, cand_s, cand_t, fs, ft, cfg, g, prog
     if T is None or not _valid(T):
         return RouteResult(name, None, False, "every hypothesis was degenerate (zero scale or collinear points)",
                            counts, stats, time.perf_counter() - t0)
-    centre = source.means[cand_s].double().mean(0)
-    if trusted_before is not None and same_pose(T, trusted_before.T_target_source, centre, ext_t,
-                                                cfg.ransac.distinct_deg, cfg.contest):
+    if trusted_before is not None and _one_pose(source, cand_s, ext_t, cfg)(T, trusted_before.T_target_source):
         counts["inlier_pairs"] = int(_support_stats(pairs, T, ext_t, cfg, stats).sum())
         return RouteResult(name, T, False, f"the pose of the {trusted_before.route} route's trusted result (not "
                            "polished or checked again)", counts, stats, time.perf_counter() - t0, runner_up)
@@ -407,8 +411,7 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
     """Every route's result and competitive runner-up compete on depth agreement when they are distinct poses
     (`contest.decide`). -> (the result, whether the contest decided its trust)"""
     ext_t = target.robust_extent()
-    centre = source.means[cand_s].double().mean(0)
-    one_pose = lambda A, B: same_pose(A, B, centre, ext_t, cfg.ransac.distinct_deg, cfg.contest)  # noqa: E731
+    one_pose = _one_pose(source, cand_s, ext_t, cfg)
     routes = [r for r in results.values() if r.T_target_source is not None]
     poses = [T for r in routes for T in (r.T_target_source, r.runner_up) if T is not None]
     if all(one_pose(A, B) for A in poses for B in poses):
