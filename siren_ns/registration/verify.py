@@ -18,6 +18,7 @@ from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.render import render_map
 from siren_ns.render.cameras import PinholeCameras, intrinsics, ring_cameras, surface_points
+from siren_ns.render.level_of_detail import merge_in_voxels, nearest_pixel_width
 from siren_ns.render.view_planning import plan_views, principal_frame
 from siren_ns.render.visibility import DepthBuffers, depth_buffers, project_into
 
@@ -73,6 +74,12 @@ class VerifyConfig:
     """Views planned around each map for that check."""
     free_space_size: int = 128
     """Their width in pixels (height three quarters of it)."""
+    free_space_lod_pixels: float = 1.0
+    """Those views draw a coarser stand-in of the map (`level_of_detail.merge_in_voxels`): its Gaussians smaller
+    than this many pixels at the nearest depths the views see, merged per voxel of that size (0: the map itself).
+    Measured on a generated 90k-Gaussian map (2 cores): its 16 views 2.2 → 1.4 s, the free-space fraction of a
+    correct result 0.0159 → 0.0163 (2 pixels: 0.8 s, 0.0175). Not used for the depth agreement: its 1 %
+    tolerance is too tight (a correct result's agreement 0.74 → 0.66 at 1 pixel)."""
     free_space_tolerance: float = 0.02
     """A centre violates free space when it is nearer the camera than the surface by more than this fraction of
     the target's robust extent."""
@@ -232,7 +239,8 @@ def seen_space(gmap: GaussianMap, cfg: VerifyConfig, device="cpu") -> SeenSpace:
     H = max(1, round(0.75 * W))
     # under 10 centres free_space_violations measures nothing: no views to plan
     cams = plan_views(m, cfg.free_space_views, 0, W, H, oriented=True) if len(m) >= 10 else None
-    buffers = (depth_buffers(m, cams.c2w, cams.K, torch.tensor([[W, H]] * len(cams.c2w)), W, cfg.min_alpha, device)
+    drawn = merge_in_voxels(m, cfg.free_space_lod_pixels * nearest_pixel_width(m.means, cams)) if cams is not None else m
+    buffers = (depth_buffers(drawn, cams.c2w, cams.K, torch.tensor([[W, H]] * len(cams.c2w)), W, cfg.min_alpha, device)
                if cams is not None else DepthBuffers(torch.zeros(0, 4, 4), torch.zeros(0, 3, 3), []))
     return SeenSpace(m.means.detach().double().cpu(), buffers)
 
