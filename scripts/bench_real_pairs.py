@@ -44,6 +44,7 @@ from siren_ns.geometry.frames import in_model_frames  # noqa: E402
 from siren_ns.registration.lift import LiftConfig, lift_features  # noqa: E402
 from siren_ns.registration.local_features import LocalFeatureConfig  # noqa: E402
 from siren_ns.registration.pipeline import CoarseConfig, RegistrationError, register_pair  # noqa: E402
+from siren_ns.registration.verify import VerifyConfig  # noqa: E402
 
 OURS = {
     "baked (auto)": CoarseConfig(),
@@ -52,6 +53,7 @@ OURS = {
     "geometric": CoarseConfig(route="geometric"),
     "lifted (auto)": CoarseConfig(),
     "both lifted (auto)": CoarseConfig(),
+    "semantic, free space at full detail": CoarseConfig(route="semantic", verify=VerifyConfig(free_space_lod_pixels=0)),
 }
 """'lifted': the source's plain .ply lifted, the target's baked features; 'both lifted': both maps' features
 dropped and lifted (what `ns-siren-register` does when any map of a run has none)."""
@@ -63,6 +65,7 @@ FINE = {
     "baked (auto) + fine (XFeat+LighterGlue)": ("baked (auto)", FineConfig(features=LocalFeatureConfig(method="xfeat"))),
     "baked (auto) + fine (sfm)": ("baked (auto)", FineConfig(features=_SIFT, solver="sfm")),
     "semantic + fine": ("semantic", FineConfig()),
+    "semantic, free space at full detail + fine": ("semantic, free space at full detail", FineConfig()),
     "SIREN-NR + fine": ("SIREN-NR", FineConfig()),
     "lifted (auto) + fine": ("lifted (auto)", FineConfig()),
     "geometric + fine": ("geometric", FineConfig()),
