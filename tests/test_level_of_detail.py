@@ -21,12 +21,10 @@ def _reference_merge(gmap, voxel):
     """One cell at a time: {cell: (mean, covariance, opacity)} of the cells with two or more small members,
     and the indices of the Gaussians kept as they were."""
     cells: dict[tuple, list[int]] = {}
-    lo = gmap.means.double().min(0).values
-    kept = []
-    for i in range(len(gmap)):
-        if float(gmap.scales[i].max()) >= voxel:
-            kept.append(i)
-            continue
+    small = [i for i in range(len(gmap)) if float(gmap.scales[i].max()) < voxel]
+    lo = gmap.means[small].double().min(0).values  # the grid starts at the small Gaussians' corner
+    kept = sorted(set(range(len(gmap))) - set(small))
+    for i in small:
         key = tuple(int(v) for v in torch.floor((gmap.means[i].double() - lo) / voxel))
         cells.setdefault(key, []).append(i)
     cov_all, out = _covariances(gmap), {}

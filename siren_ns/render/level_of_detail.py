@@ -85,6 +85,7 @@ def nearest_pixel_width(points: Tensor, cams: PinholeCameras, quantile: float = 
     widths = []
     for i in range(len(cams.c2w)):
         _, z, inside = project_into(x, cams.c2w[i].cpu(), cams.K[i].cpu(), cams.width, cams.height)
-        if int(inside.sum()):
-            widths.append(float(torch.quantile(z[inside][:1 << 20], quantile)) / float(cams.K[i, 0, 0]))
+        z = z[inside]
+        if len(z):  # torch.quantile takes at most 2^24 values: an even subsample of a larger map's
+            widths.append(float(torch.quantile(z[::len(z) // 2**20 + 1], quantile)) / float(cams.K[i, 0, 0]))
     return min(widths, default=float("inf"))
