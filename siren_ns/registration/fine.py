@@ -585,7 +585,7 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
         return _Renders(out.rgb.cpu(), out.depth.cpu(), out.alpha.cpu())
 
     def render_source(T: Sim3) -> _Renders:
-        return render(opaque(crop_to_box(source.transformed(T), centre, R, lo, hi)))
+        return render(opaque(crop_to_box(source, centre, R, lo, hi, T)))
 
     progress(f"fine stage: rendering both maps at {len(cams)} poses")
     t = time.perf_counter()

@@ -9,7 +9,7 @@ cropped to that enlarged region, so that content only one map has cannot hide th
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -111,8 +111,13 @@ def in_box(points: Tensor, centre: Tensor, R: Tensor, lo: Tensor, hi: Tensor) ->
     return ((local >= lo) & (local <= hi)).all(-1)
 
 
-def crop_to_box(gmap: GaussianMap, centre: Tensor, R: Tensor, lo: Tensor, hi: Tensor) -> GaussianMap:
-    return gmap.select(in_box(gmap.means, centre, R, lo, hi))
+def crop_to_box(gmap: GaussianMap, centre: Tensor, R: Tensor, lo: Tensor, hi: Tensor, T: Sim3 | None = None
+                ) -> GaussianMap:
+    """The Gaussians of `gmap` (moved by T) in the box, moved: cropped first, since moving rotates every
+    Gaussian's SH bands."""
+    if T is None:
+        return gmap.select(in_box(gmap.means, centre, R, lo, hi))
+    return gmap.select(in_box(T.apply(gmap.means), centre, R, lo, hi)).transformed(T)
 
 
 def dominant_plane(points: Tensor, tolerance: float, min_fraction: float, hypotheses: int = 200,
@@ -196,9 +201,11 @@ def depth_agreement(source: GaussianMap, target: GaussianMap, T_target_source: S
         return DepthAgreement(float("nan"), 0, 0.0, 0.0, float("nan"), 0)
     cams, centre, R, lo, hi = overlap_views(focus.double(), cfg.views, cfg.width, cfg.height, cfg.enlarge)
     thickness = float(hi[2] - lo[2]) / cfg.enlarge / target_extent
-    opaque = lambda m: m.select(m.opacities >= cfg.min_opacity).without_features()  # noqa: E731
-    moved = opaque(crop_to_box(source.transformed(T_target_source), centre, R, lo, hi))
-    tgt = opaque(crop_to_box(target, centre, R, lo, hi))
+    # A depth render reads neither features nor SH bands: dropped before the source is moved (which rotates them)
+    bare = lambda m: replace(m.without_features(), sh_rest=m.sh_rest[:, :0])  # noqa: E731
+    opaque = lambda m: m.select(m.opacities >= cfg.min_opacity)  # noqa: E731
+    moved = opaque(crop_to_box(bare(source), centre, R, lo, hi, T_target_source))
+    tgt = opaque(crop_to_box(bare(target), centre, R, lo, hi))
     if len(moved) == 0 or len(tgt) == 0:
         return DepthAgreement(float("nan"), 0, 0.0, thickness, float("nan"), len(cams))
     tol = cfg.depth_tolerance * target_extent
