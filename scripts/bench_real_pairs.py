@@ -117,6 +117,8 @@ def run_pair(path: Path, methods: tuple[str, ...] = (), open3d: bool = True, dev
                      "trusted": res.trusted, "route": res.route, "reason": res.reason,
                      "seconds": res.seconds, "wall_seconds": time.perf_counter() - t0,
                      "routes": {k: {"trusted": v["trusted"], "support": v["support"]} for k, v in res.routes.items()},
+                     # the figures the final verdict was taken on (depth agreement, free space, ...)
+                     "support": {k: v for k, v in res.support.items() if isinstance(v, (int, float))},
                      **({"fine": {k: res.fine.get(k) for k in ("refined", "confirmed", "reason", "render_agreement")},
                          "coarse": _errors(Sim3.from_dict(res.fine["T_target_source_coarse"]), T_true, source, target)}
                         if res.fine else {}),
