@@ -87,3 +87,17 @@ def test_a_rival_standing_in_seen_empty_space_neither_wins_nor_casts_doubt():
     cands[1].agreement = 0.95
     v = decide(cands, same, False, 0.05, 200, CFG, max_free_space=0.11)
     assert v.winner == 0 and not v.trusted
+
+
+def test_a_winner_without_a_checkable_rival_must_keep_out_of_seen_empty_space():
+    def unrivalled(free_space):
+        cands = [Candidate("semantic", "semantic", _yaw(0), 0.72, 4000, 0.1, incumbent=True, free_space=free_space),
+                 Candidate("semantic runner-up", "semantic", _yaw(160), 0.80, 4000, 0.02)]  # flat: no rival
+        same = [[same_pose(a.T_target_source, b.T_target_source, CENTRE, 1.0, 20.0, CFG) for b in cands]
+                for a in cands]
+        return decide(cands, same, False, 0.05, 200, CFG, max_free_space=0.11)
+    v = unrivalled(0.02)  # as the correct unrivalled winners measured (0.004-0.035)
+    assert v.winner == 0 and v.trusted and "no distinct one checkable" in v.reason
+    for fs in (0.097, math.nan):  # the disjoint pair's; not measured
+        v = unrivalled(fs)
+        assert v.winner == 0 and not v.trusted and v.reason is None

@@ -65,8 +65,8 @@ class RegisterConfig:
     fine: bool = True
     """Fine photometric stage after the coarse one: both maps rendered around their overlap, optical flow (or
     SIFT) between the renders, the residual Sim(3), then ICP; the result must be confirmed by the renders to be
-    trusted (--no-fine: coarse only, without that confirmation; on the generated suites coarse only trusted 1 of 40
-    disjoint pairs and 2 imprecise results that the fine stage refuses or refines)."""
+    trusted (--no-fine: coarse only, without that confirmation; on the generated suites coarse only trusted two
+    hard-plain results 1.0° and 1.6° off, and the fine stage takes the second to 0.11°)."""
     gt_transform: Optional[Path] = None
     """A ground-truth T_target_source (a transform.json of ours, or a JSON 4x4 matrix or {"matrix": 4x4}), in the
     maps' model frames, or in their data frames under "T_target_source_data_frames": the errors of each stage

@@ -37,6 +37,12 @@ class ContestConfig:
     this of its own, or exceeds it without the margins above. Correct semantic results on the hard suite led
     the distinct geometric candidates by 0.11–0.28; the geometric route's correct result on hard-plain seed 4
     led the semantic half-turn by 0.06."""
+    unrivalled_max_free_space: float = 0.05
+    """A candidate with no distinct rival checkable has no lead to show: it wins over a refusal only if, beyond
+    the agreement bar, at most this fraction of either map's centres stand in space the other saw empty. Measured
+    (2026-12-24, every such winner in the generated suites' runs, with and without the fine stage, and three
+    random streams of hard-plain): the 17 correct ones 0.004–0.035 (agreement 0.78–0.90); the one wrong one, a
+    disjoint hard pair registered coarse only, 0.097 (agreement 0.72)."""
     same_shift: float = 0.1
     """Two candidates are one pose when their rotations differ by less than `ransac.distinct_deg` and they put
     the source's centre within this fraction of the target's extent of each other."""
@@ -109,7 +115,8 @@ def decide(cands: list[Candidate], same: list[list[bool]], incumbent_trusted: bo
             f"{cands[rival].label} gives a transform {turn(rival):.0f}° from it whose depths agree nearly as well "
             f"({cands[rival].agreement:.0%} against {cands[best].agreement:.0%}): the scene is symmetric or "
             f"repetitive and the two cannot be told apart"))
-    if cands[best].agreement >= cfg.min_agreement and lead >= cfg.margin:
+    unrivalled_ok = bool(rivals) or cands[best].free_space <= cfg.unrivalled_max_free_space
+    if cands[best].agreement >= cfg.min_agreement and lead >= cfg.margin and unrivalled_ok:
         won = cands[best]
         versus = f"the next distinct one's {second:.0%}" if rivals else "no distinct one checkable"
         return ContestVerdict(best, True, (
