@@ -41,8 +41,9 @@ class ContestConfig:
     """A candidate with no distinct rival checkable has no lead to show: it wins over a refusal only if, beyond
     the agreement bar, at most this fraction of either map's centres stand in space the other saw empty. Measured
     (2026-12-24, every such winner in the generated suites' runs, with and without the fine stage, and three
-    random streams of hard-plain): the 17 correct ones 0.004–0.035 (agreement 0.78–0.90); the one wrong one, a
-    disjoint hard pair registered coarse only, 0.097 (agreement 0.72)."""
+    random streams of hard-plain): the 17 correct ones 0.004–0.035 (agreement 0.78–0.90); a disjoint hard pair
+    registered coarse only, 0.097 (agreement 0.72); a hard-plain pair registered coarse only, 1.6° off in the
+    right pose's basin, 0.027 (still trusted: the fine stage takes it to 0.11°)."""
     same_shift: float = 0.1
     """Two candidates are one pose when their rotations differ by less than `ransac.distinct_deg` and they put
     the source's centre within this fraction of the target's extent of each other."""
