@@ -139,6 +139,10 @@ class GaussianMap:
     def without_features(self) -> "GaussianMap":
         return replace(self, features=None, encoder=None)
 
+    def for_depth_renders(self) -> "GaussianMap":
+        """Without what a depth render does not read: features and the SH bands above the first."""
+        return replace(self.without_features(), sh_rest=self.sh_rest[:, :0])
+
     def finite_mask(self) -> Tensor:
         """[N] bool: every parameter of the Gaussian is finite."""
         ok = torch.ones(len(self), dtype=torch.bool, device=self.device)

@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 from siren_ns.geometry.quaternions import quat_to_rotmat
+from siren_ns.geometry.voxels import voxel_ids
 
 
 @dataclass
@@ -67,8 +68,7 @@ def describe(means: Tensor, quats: Tensor, log_scales: Tensor, extent: float, cf
 
     pts = means.double()
     voxel = cfg.voxel * extent
-    cells = torch.floor((pts - pts.amin(0)) / voxel).long()
-    _, inv = torch.unique(cells, dim=0, return_inverse=True)
+    inv = voxel_ids(pts, voxel)
     n_vox = int(inv.max()) + 1
     counts = torch.zeros(n_vox, dtype=torch.float64).index_add_(0, inv, torch.ones(len(pts), dtype=torch.float64))
     centres = torch.zeros(n_vox, 3, dtype=torch.float64).index_add_(0, inv, pts) / counts[:, None]

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor
 
 from siren_ns.geometry.sim3 import Sim3
+from siren_ns.geometry.voxels import voxel_ids
 from siren_ns.registration.closed_form import solve_sim3
 
 
@@ -71,11 +72,6 @@ class RansacResult:
     """Its refitted transform (None when `runner_up_coverage` is 0)."""
 
 
-def _voxel_ids(q: Tensor, voxel: float) -> Tensor:
-    cells = torch.floor(q / voxel).long()
-    return torch.unique(cells, dim=0, return_inverse=True)[1]
-
-
 def _coverage(inl: Tensor, vid: Tensor, n_vox: int) -> Tensor:
     """inl: [B, E] bool, vid: [E] voxel ids -> [B] number of distinct voxels holding an inlier."""
     occ = torch.zeros(inl.shape[0], n_vox, device=inl.device)
@@ -87,7 +83,7 @@ def support(T: Sim3, p: Tensor, q: Tensor, threshold: float, voxel: float) -> tu
     """How well pairs agree with T: inlier mask [E], target voxels their inliers occupy, and that count over
     the voxels all matched target points occupy. p, q: [E, 3]"""
     inl = (T.apply(p.double()) - q.double()).norm(dim=-1) < threshold
-    vid = _voxel_ids(q.double(), voxel)
+    vid = voxel_ids(q.double(), voxel, q.new_zeros(3, dtype=torch.float64))
     n_vox = int(vid.max()) + 1
     cov = int(_coverage(inl[None], vid, n_vox)[0])
     return inl, cov, cov / n_vox
@@ -165,7 +161,7 @@ def ransac_sim3(p: Tensor, q: Tensor, w: Tensor, source_extent: float, target_ex
     thr = cfg.inlier_threshold * target_extent
     score_idx = torch.randperm(E, generator=generator)[:cfg.max_score_pairs].to(dev)
     ps, qs = p[score_idx], q[score_idx]
-    vid_all = _voxel_ids(q, cfg.coverage_voxel * target_extent)
+    vid_all = voxel_ids(q, cfg.coverage_voxel * target_extent, q.new_zeros(3))
     vid = torch.unique(vid_all[score_idx], return_inverse=True)[1]
     n_vox = int(vid.max()) + 1
     best = []  # (coverage, inlier fraction, s, R, t)

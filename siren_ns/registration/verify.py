@@ -9,7 +9,7 @@ cropped to that enlarged region, so that content only one map has cannot hide th
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -201,11 +201,10 @@ def depth_agreement(source: GaussianMap, target: GaussianMap, T_target_source: S
         return DepthAgreement(float("nan"), 0, 0.0, 0.0, float("nan"), 0)
     cams, centre, R, lo, hi = overlap_views(focus.double(), cfg.views, cfg.width, cfg.height, cfg.enlarge)
     thickness = float(hi[2] - lo[2]) / cfg.enlarge / target_extent
-    # A depth render reads neither features nor SH bands: dropped before the source is moved (which rotates them)
-    bare = lambda m: replace(m.without_features(), sh_rest=m.sh_rest[:, :0])  # noqa: E731
+    # stripped before the source is moved, which would rotate the SH bands a depth render does not read
     opaque = lambda m: m.select(m.opacities >= cfg.min_opacity)  # noqa: E731
-    moved = opaque(crop_to_box(bare(source), centre, R, lo, hi, T_target_source))
-    tgt = opaque(crop_to_box(bare(target), centre, R, lo, hi))
+    moved = opaque(crop_to_box(source.for_depth_renders(), centre, R, lo, hi, T_target_source))
+    tgt = opaque(crop_to_box(target.for_depth_renders(), centre, R, lo, hi))
     if len(moved) == 0 or len(tgt) == 0:
         return DepthAgreement(float("nan"), 0, 0.0, thickness, float("nan"), len(cams))
     tol = cfg.depth_tolerance * target_extent
