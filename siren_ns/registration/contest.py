@@ -44,6 +44,12 @@ class ContestConfig:
     random streams of hard-plain): the 17 correct ones 0.004–0.035 (agreement 0.78–0.90); a disjoint hard pair
     registered coarse only, 0.097 (agreement 0.72); a hard-plain pair registered coarse only, 1.6° off in the
     right pose's basin, 0.027 (still trusted: the fine stage takes it to 0.11°)."""
+    half_turn_placements: int = 2
+    """When no result is trusted, the best one turned by 180° about each principal axis of the target competes
+    too, at this many placements each (`half_turns`; 0: none). On the hard suite's plain pairs every route's
+    correspondences prefer a half-turn about the floor's normal to the truth (seeds 0 and 8)."""
+    half_turn_voxel: float = 0.02
+    """Cell of the occupancy grids that place a half-turn, as a fraction of the target's extent."""
     same_shift: float = 0.1
     """Two candidates are one pose when their rotations differ by less than `ransac.distinct_deg` and they put
     the source's centre within this fraction of the target's extent of each other."""
@@ -65,10 +71,12 @@ class Candidate:
     """Not checked: one pose with this candidate, which was."""
     free_space: float = math.nan
     """Free-space violations (`verify.free_space_violations`; nan: not measured)."""
+    focus: str | None = None
+    """The route whose correspondences agreeing with it the depth views looked at (None: its own route's)."""
 
     def summary(self) -> dict:
         return {"label": self.label, "depth_agreement": self.agreement, "depth_pixels": self.pixels,
-                "inlier_thickness": self.thickness, "same_pose_as": self.same_as,
+                "inlier_thickness": self.thickness, "same_pose_as": self.same_as, "viewed_from": self.focus or self.route,
                 "free_space_violations": self.free_space}
 
 

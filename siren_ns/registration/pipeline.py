@@ -15,14 +15,16 @@ from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.metrics import rotation_error_deg
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.registration.closed_form import covariance_factors, resolve_axis_labels, solve_sim3
-from siren_ns.registration.contest import Candidate, ContestConfig, decide, same_pose, valid
+from siren_ns.registration.contest import Candidate, ContestConfig, ContestVerdict, decide, same_pose, valid
 from siren_ns.registration.extract import ExtractConfig, match_subset, prefilter, select_gaussians
 from siren_ns.registration.geometric import GeometricConfig, describe
+from siren_ns.registration.half_turns import half_turns
 from siren_ns.registration.match import MatchConfig, fpfh_descriptors, match
 from siren_ns.registration.polish import PolishConfig, polish_icp
 from siren_ns.registration.ransac import RansacConfig, ransac_sim3, support
 from siren_ns.registration.similarity import TopK, mutual_top_k, normalise_features
 from siren_ns.registration.verify import VerifyConfig, depth_agreement, free_space_violations
+from siren_ns.render.view_planning import principal_frame
 
 if TYPE_CHECKING:
     from siren_ns.registration.fine import FineConfig
@@ -406,6 +408,38 @@ def _best(results: dict[str, RouteResult]) -> RouteResult:
     return next(r for r in trusted if agreement(r) >= top - AGREEMENT_TIE)
 
 
+def _half_turns(best: RouteResult, source, target, cand_s, cand_t, cfg: CoarseConfig, progress, seen,
+                one_pose: Callable[[Sim3, Sim3], bool]) -> list[Candidate]:
+    """The best result's `half_turns`, polished, as unchecked contest candidates. One that is one pose with another
+    turn, or that stands in space the other map saw empty, is dropped. One pose with a route's result or
+    runner-up is kept: placed by the occupancy of the whole overlap, it is often the closer of the two (hard-plain
+    seed 3: the geometric result 5.2° off, the turn of the union's 0.95°)."""
+    ext_t = target.robust_extent()
+    _, axes, _, _ = principal_frame(target.means[cand_t])
+    out, known = [], []
+    progress("no result is trusted: placing its half-turns about the target's principal axes")
+    for label, T in half_turns(best.T_target_source, axes, source.means[cand_s], target.means[cand_t],
+                               cfg.contest.half_turn_voxel * ext_t, cfg.contest.half_turn_placements):
+        if cfg.polish.enabled:
+            polished = _polish(source, target, cand_s, cand_t, T, ext_t, cfg).T_target_source
+            T = polished if _valid(polished) else T
+        if any(one_pose(T, A) for A in known):
+            continue
+        known.append(T)
+        free_space = free_space_violations(source, target, T, cfg.verify, ext_t, cfg.device, seen)
+        if free_space <= cfg.verify.max_free_space:
+            out.append(Candidate(f"{best.route} result {label}", best.route, T, math.nan, 0, math.nan,
+                                 free_space=free_space))
+    return out
+
+
+def _better_view(a: Candidate, b: Candidate, cfg: CoarseConfig) -> bool:
+    """Whether a's depth check of a pose counts for more than b's: one that can compete (enough pixels, a support
+    that is not flat) over one that cannot, then the higher agreement."""
+    key = lambda c: (valid(c, cfg.verify.min_thickness, cfg.verify.min_pixels), c.agreement)  # noqa: E731
+    return math.isfinite(a.agreement) and key(a) > key(b)
+
+
 def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str, _Correspondences], source,
              target, cand_s, cand_t, cfg: CoarseConfig, progress, seen=None) -> tuple[RouteResult, bool]:
     """Every route's result and competitive runner-up compete on depth agreement when they are distinct poses
@@ -414,6 +448,9 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
     one_pose = _one_pose(source, cand_s, ext_t, cfg)
     routes = [r for r in results.values() if r.T_target_source is not None]
     poses = [T for r in routes for T in (r.T_target_source, r.runner_up) if T is not None]
+    turned = [] if best.trusted or cfg.contest.half_turn_placements <= 0 else _half_turns(
+        best, source, target, cand_s, cand_t, cfg, progress, seen, one_pose)
+    poses += [c.T_target_source for c in turned]
     if all(one_pose(A, B) for A in poses for B in poses):
         return best, False
     progress("the candidates disagree: rendering each to compare depth agreement")
@@ -427,32 +464,50 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
             T = r.runner_up if not cfg.polish.enabled else _polish(
                 source, target, cand_s, cand_t, r.runner_up, ext_t, cfg).T_target_source
             cands.append((Candidate(f"{r.route} runner-up", r.route, T, math.nan, 0, math.nan), sets[r.route]))
+    cands += [(c, sets[best.route]) for c in turned]
     same = [[one_pose(a.T_target_source, b.T_target_source) for b, _ in cands] for a, _ in cands]
     max_fs = cfg.verify.max_free_space
     competes = lambda c: valid(c, cfg.verify.min_thickness, cfg.verify.min_pixels, max_fs)  # noqa: E731
+    # With nothing trusted, no route's correspondences are the right place to look from: every candidate is
+    # checked at each route's that agree with it (not the union's: both at once), and keeps its best view.
+    views_from = {n: p for n, p in sets.items() if n != "union"} or sets
     checked: dict[int, dict] = {}  # the depth figures of the candidates checked here
     for i, (c, pairs) in enumerate(cands):
-        if not math.isnan(c.agreement):
+        own = not math.isnan(c.agreement)
+        if own and best.trusted:
             continue
-        # One competing check per pose is enough: decide() compares poses by their best-drawing candidate.
+        # One competing check per pose is enough: decide() compares poses by their best-drawing candidate. With
+        # nothing trusted, each is checked: one pose's candidates can lie degrees apart, and the closest should win.
         twin = next((o for j, (o, _) in enumerate(cands) if j != i and same[i][j] and competes(o)), None)
-        if twin is not None:
+        if twin is not None and not own and best.trusted:
             c.same_as = twin.label
             continue
-        st: dict = {}
-        inl = _support_stats(pairs, c.T_target_source, ext_t, cfg, st)
-        _depth_verdict(source, target, c.T_target_source, ext_t, pairs.q[inl], cfg, st, seen)
-        c.agreement, c.pixels, c.thickness = st["depth_agreement"], st["depth_pixels"], st["inlier_thickness"]
-        c.free_space = st.get("free_space_violations", math.nan)
-        checked[i] = {k: v for k, v in st.items()
-                      if k.startswith("depth_") or k == "inlier_thickness"}
+        for name, focus in (views_from.items() if not best.trusted else [(c.route, pairs)]):
+            if own and focus is pairs:
+                continue
+            st: dict = {}
+            inl = _support_stats(focus, c.T_target_source, ext_t, cfg, st)
+            _depth_verdict(source, target, c.T_target_source, ext_t, focus.q[inl], cfg, st, seen)
+            view = Candidate(c.label, c.route, c.T_target_source, st["depth_agreement"], st["depth_pixels"],
+                             st["inlier_thickness"])
+            if math.isnan(c.agreement) or _better_view(view, c, cfg):
+                c.agreement, c.pixels, c.thickness, c.focus = view.agreement, view.pixels, view.thickness, name
+                c.free_space = st.get("free_space_violations", c.free_space)
+                checked[i] = {k: v for k, v in st.items() if k.startswith("depth_") or k == "inlier_thickness"}
     # A candidate that would compete on depth must also keep out of the space the other map saw empty.
     for c, _ in cands:
         if math.isnan(c.free_space) and valid(c, cfg.verify.min_thickness, cfg.verify.min_pixels):
             c.free_space = free_space_violations(source, target, c.T_target_source, cfg.verify, ext_t, cfg.device,
                                                  seen)
-    v = decide([c for c, _ in cands], same, best.trusted, cfg.verify.min_thickness, cfg.verify.min_pixels,
-               cfg.contest, max_fs)
+    def verdict(n: int) -> ContestVerdict:  # among the first n candidates
+        if all(same[i][j] for i in range(n) for j in range(n)):
+            return ContestVerdict(next(i for i in range(n) if cands[i][0].incumbent), best.trusted, None)
+        return decide([c for c, _ in cands[:n]], [row[:n] for row in same[:n]], best.trusted,
+                      cfg.verify.min_thickness, cfg.verify.min_pixels, cfg.contest, max_fs)
+
+    v = verdict(len(cands))
+    if v.winner < len(cands) - len(turned):  # a half-turn that does not win changes nothing
+        v = verdict(len(cands) - len(turned))
     won, pairs = cands[v.winner]
     summary = [{**c.summary(), "competes": competes(c), "free_space_out": c.free_space > max_fs,
                 "rotation_from_result_deg": rotation_error_deg(c.T_target_source.R, won.T_target_source.R)}
