@@ -1,5 +1,6 @@
 import math
 
+import pytest
 import torch
 
 from siren_ns.geometry.axis_angle import axis_angle_to_rotmat
@@ -85,9 +86,10 @@ def test_a_half_turn_about_the_vertical_is_placed_back_on_the_truth():
     assert (T.apply(centre) - T_true.apply(centre)).norm() < 3 * 0.05
 
 
-def _contest_on_a_turned_result(placements: int):
+def _contest_on_a_turned_result(placements: int, second_route: bool = False):
     """A generated pair whose only route result is the truth turned 180° about the target's vertical, backed by
     70 % of its correspondences and refused (no RANSAC runner-up): what the hard suite's plain pairs give.
+    second_route: all of them back the turn, and a geometric route without a result holds pairs of the truth.
     -> (contest's result, whether the contest decided, T_true), in the centred maps' frames"""
     import dataclasses
 
@@ -104,9 +106,12 @@ def _contest_on_a_turned_result(placements: int):
     g = torch.Generator().manual_seed(0)
     overlap = torch.nonzero(pair.source_in_overlap).squeeze(-1)
     p = source.means[overlap[torch.randperm(len(overlap), generator=g)[:2000]]].double()
-    turned = torch.rand(len(p), generator=g) < 0.7
+    turned = torch.rand(len(p), generator=g) < (1.0 if second_route else 0.7)
     q = torch.where(turned[:, None], T_wrong.apply(p), T_true.apply(p))
-    sets = {"semantic": P._Correspondences(p, q, torch.ones(len(p), dtype=torch.float64), {})}
+    ones = torch.ones(len(p), dtype=torch.float64)
+    sets = {"semantic": P._Correspondences(p, q, ones, {})}
+    if second_route:
+        sets["geometric"] = P._Correspondences(p, T_true.apply(p), ones, {})
     support = {"inlier_fraction": 0.7, "coverage_voxels": 300, "coverage_fraction": 0.3}
     results = {"semantic": P.RouteResult("semantic", T_wrong, False, "flat", {}, support)}
     ccfg = P.CoarseConfig(polish=dataclasses.replace(P.CoarseConfig().polish, enabled=False))
@@ -116,14 +121,18 @@ def _contest_on_a_turned_result(placements: int):
     return won, by_contest, T_true
 
 
-def test_a_refused_half_turn_is_turned_back_and_wins_the_contest():
-    won, by_contest, T_true = _contest_on_a_turned_result(2)
+@pytest.mark.parametrize("second_route", [False, True])
+def test_a_refused_half_turn_is_turned_back_and_wins_the_contest(second_route):
+    won, by_contest, T_true = _contest_on_a_turned_result(2, second_route)
     assert by_contest and won.trusted, won.reason
     assert "turned 180° about principal axis 3" in won.support["contest_winner"]
     # Unpolished: the principal vertical's tilt and one cell of the placement grid are all that is left.
     assert rotation_error_deg(won.T_target_source.R, T_true.R) < 2.0
     labels = [c["label"] for c in won.support["contest"]]
     assert labels[0] == "semantic" and all("turned" in label for label in labels[1:])
+    winner = next(c for c in won.support["contest"] if c["label"] == won.support["contest_winner"])
+    # No semantic pair backs the truth: its depths are seen from the correspondences that do.
+    assert winner["viewed_from"] == ("geometric" if second_route else "semantic")
 
 
 def test_without_half_turns_the_refused_turn_stays_refused():

@@ -1,5 +1,6 @@
-"""When the candidate transforms disagree (the routes' results, RANSAC's runner-ups), they compete on depth
-agreement: the one figure that no route's correspondences can inflate.
+"""When the candidate transforms disagree (the routes' results, RANSAC's runner-ups and, when none is trusted,
+the best one's half-turns), they compete on depth agreement: the one figure that no route's correspondences can
+inflate.
 
 A symmetric floor, a repeated object or weak lifted features can give one route many correspondences that
 agree with a wrong transform (the hard suite's plain pairs: 180° turns about the floor's normal, covering
@@ -46,8 +47,9 @@ class ContestConfig:
     right pose's basin, 0.027 (still trusted: the fine stage takes it to 0.11°)."""
     half_turn_placements: int = 2
     """When no result is trusted, the best one turned by 180° about each principal axis of the target competes
-    too, at this many placements each (`half_turns`; 0: none). On the hard suite's plain pairs every route's
-    correspondences prefer a half-turn about the floor's normal to the truth (seeds 0 and 8)."""
+    too, at this many placements each (`half_turns`; 0: none); one that does not win changes nothing. On the
+    hard suite's plain pairs every route's correspondences prefer a half-turn about the floor's normal to the
+    truth (seeds 0 and 8): turned back, they draw 0.76 and 0.83 (the results 0.54 and 0.57) and are trusted."""
     half_turn_voxel: float = 0.02
     """Cell of the occupancy grids that place a half-turn, as a fraction of the target's extent."""
     same_shift: float = 0.1

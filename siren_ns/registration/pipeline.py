@@ -468,23 +468,21 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
     same = [[one_pose(a.T_target_source, b.T_target_source) for b, _ in cands] for a, _ in cands]
     max_fs = cfg.verify.max_free_space
     competes = lambda c: valid(c, cfg.verify.min_thickness, cfg.verify.min_pixels, max_fs)  # noqa: E731
-    # With nothing trusted, no route's correspondences are the right place to look from: every candidate is
-    # checked at each route's that agree with it (not the union's: both at once), and keeps its best view.
+    # No route's correspondences chose a turn, so none is the right place to look at it from: a turn is checked
+    # at each route's that agree with it (not the union's: both at once), and keeps its best view. It is checked
+    # even when one pose with a checked candidate: one pose spans degrees, and the closest should win.
     views_from = {n: p for n, p in sets.items() if n != "union"} or sets
     checked: dict[int, dict] = {}  # the depth figures of the candidates checked here
     for i, (c, pairs) in enumerate(cands):
-        own = not math.isnan(c.agreement)
-        if own and best.trusted:
+        turn = i >= len(cands) - len(turned)
+        if not math.isnan(c.agreement):
             continue
-        # One competing check per pose is enough: decide() compares poses by their best-drawing candidate. With
-        # nothing trusted, each is checked: one pose's candidates can lie degrees apart, and the closest should win.
+        # One competing check per pose is enough: decide() compares poses by their best-drawing candidate.
         twin = next((o for j, (o, _) in enumerate(cands) if j != i and same[i][j] and competes(o)), None)
-        if twin is not None and not own and best.trusted:
+        if twin is not None and not turn:
             c.same_as = twin.label
             continue
-        for name, focus in (views_from.items() if not best.trusted else [(c.route, pairs)]):
-            if own and focus is pairs:
-                continue
+        for name, focus in (views_from.items() if turn else [(c.route, pairs)]):
             st: dict = {}
             inl = _support_stats(focus, c.T_target_source, ext_t, cfg, st)
             _depth_verdict(source, target, c.T_target_source, ext_t, focus.q[inl], cfg, st, seen)
