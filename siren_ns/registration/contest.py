@@ -78,8 +78,8 @@ class Candidate:
 
     def summary(self) -> dict:
         return {"label": self.label, "depth_agreement": self.agreement, "depth_pixels": self.pixels,
-                "inlier_thickness": self.thickness, "same_pose_as": self.same_as, "viewed_from": self.focus or self.route,
-                "free_space_violations": self.free_space}
+                "inlier_thickness": self.thickness, "same_pose_as": self.same_as,
+                "viewed_from": self.focus or self.route, "free_space_violations": self.free_space}
 
 
 @dataclass
