@@ -6,7 +6,7 @@ import torch
 from siren_ns.geometry.axis_angle import axis_angle_to_rotmat
 from siren_ns.geometry.metrics import rotation_error_deg
 from siren_ns.geometry.sim3 import Sim3
-from siren_ns.registration.half_turns import correlation_peaks, half_turns, occupancy, robust_box
+from siren_ns.registration.half_turns import correlation_peaks, grid_box, half_turns, occupancy
 from siren_ns.render.view_planning import principal_frame
 
 
@@ -15,7 +15,7 @@ def _reference_correlation(source: torch.Tensor, target: torch.Tensor, voxel: fl
     cell; cells counted from each set's robust box corner as `correlation_peaks` does."""
     cells = []
     for pts in (source, target):
-        lo, hi = robust_box(pts)
+        lo, hi = grid_box(pts)
         idx = ((pts - lo) / voxel).floor().long()
         inside = ((idx >= 0) & (idx <= ((hi - lo) / voxel).ceil().long())).all(1)
         counts: dict[tuple, int] = {}

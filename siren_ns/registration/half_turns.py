@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from siren_ns.gaussians import robust_box
 from siren_ns.geometry.axis_angle import axis_angle_to_rotmat
 from siren_ns.geometry.sim3 import Sim3
 
@@ -23,12 +24,12 @@ MAX_CELLS = 128
 most 256³ floats."""
 
 
-def robust_box(points: Tensor, quantile: float = 0.01, margin: float = 0.05) -> tuple[Tensor, Tensor]:
-    """points: [N, 3] -> (lo [3], hi [3]): the per-axis quantile box, widened by `margin` of its size (floaters
-    far outside would blow up the grid)."""
-    q = torch.quantile(points.float(), torch.tensor([quantile, 1 - quantile]), dim=0).to(points.dtype)
-    pad = margin * (q[1] - q[0])
-    return q[0] - pad, q[1] + pad
+def grid_box(points: Tensor, margin: float = 0.05) -> tuple[Tensor, Tensor]:
+    """points: [N, 3] -> (lo [3], hi [3]) float64: the 1–99 % `robust_box`, widened by `margin` of its size
+    (floaters far outside would blow up the grid)."""
+    lo, hi = robust_box(points, 1.0)
+    pad = margin * (hi - lo)
+    return lo - pad, hi + pad
 
 
 def occupancy(points: Tensor, lo: Tensor, voxel: float, shape: list[int]) -> Tensor:
@@ -50,7 +51,7 @@ def correlation_peaks(source_points: Tensor, target_points: Tensor, voxel: float
     weighted by the square root of its count (a dense floor would outweigh the objects on it).
     source_points: [N, 3], target_points: [M, 3] -> [(score, t [3] float64)], t accurate to a cell."""
     src, tgt = source_points.double(), target_points.double()
-    (lo_s, hi_s), (lo_t, hi_t) = robust_box(src), robust_box(tgt)
+    (lo_s, hi_s), (lo_t, hi_t) = grid_box(src), grid_box(tgt)
     voxel = max(voxel, float(torch.maximum(hi_s - lo_s, hi_t - lo_t).max()) / MAX_CELLS)
     n_s = ((hi_s - lo_s) / voxel).ceil().long() + 1
     n_t = ((hi_t - lo_t) / voxel).ceil().long() + 1

@@ -292,8 +292,9 @@ def _support_verdict(stats: dict, cfg: CoarseConfig) -> tuple[bool, str]:
 
 
 def _depth_verdict(source, target, T, ext_t, inlier_points, cfg: CoarseConfig, stats: dict,
-                   seen: dict | None = None) -> tuple[bool, str]:
-    """seen: `verify.free_space_violations`'s per-registration renders of each map."""
+                   seen: dict | None = None, free_space: float = math.nan) -> tuple[bool, str]:
+    """seen: `verify.free_space_violations`'s per-registration renders of each map. free_space: T's free-space
+    fraction when already measured (it does not depend on the inlier points)."""
     da = depth_agreement(source, target, T, inlier_points, cfg.verify, ext_t, cfg.device)
     stats.update(depth_agreement=da.agreement, depth_pixels=da.pixels, depth_shared_coverage=da.shared_coverage,
                  depth_median_difference=da.median_difference, depth_views=da.views, inlier_thickness=da.thickness)
@@ -307,7 +308,8 @@ def _depth_verdict(source, target, T, ext_t, inlier_points, cfg: CoarseConfig, s
     if da.agreement < cfg.verify.min_agreement:
         return False, (f"rendered from the same {da.views} views of the overlap, only {da.agreement:.0%} of the "
                        f"pixels both maps draw agree in depth (at least {cfg.verify.min_agreement:.0%} needed)")
-    fs = free_space_violations(source, target, T, cfg.verify, ext_t, cfg.device, seen)
+    fs = free_space if math.isfinite(free_space) else free_space_violations(source, target, T, cfg.verify, ext_t,
+                                                                            cfg.device, seen)
     stats.update(free_space_violations=fs)
     if fs > cfg.verify.max_free_space:
         return False, (f"the overlap agrees in depth ({da.agreement:.0%}), but {fs:.0%} of one map's Gaussians stand "
@@ -485,7 +487,7 @@ def _contest(best: RouteResult, results: dict[str, RouteResult], sets: dict[str,
         for name, focus in (views_from.items() if turn else [(c.route, pairs)]):
             st: dict = {}
             inl = _support_stats(focus, c.T_target_source, ext_t, cfg, st)
-            _depth_verdict(source, target, c.T_target_source, ext_t, focus.q[inl], cfg, st, seen)
+            _depth_verdict(source, target, c.T_target_source, ext_t, focus.q[inl], cfg, st, seen, c.free_space)
             view = Candidate(c.label, c.route, c.T_target_source, st["depth_agreement"], st["depth_pixels"],
                              st["inlier_thickness"])
             if math.isnan(c.agreement) or _better_view(view, c, cfg):
