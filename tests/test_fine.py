@@ -191,7 +191,7 @@ def test_a_round_that_raises_the_geometric_cost_is_refused_without_rendering_it(
     res = F.refine(source, target, start, dataclasses.replace(cfg, geometric_tolerance=-1.0))
     assert not res.refined and res.T_target_source is start
     assert len(renders) == 2  # the target and the source at the start; not the refused estimate
-    assert "raised the alignment cost" in res.reason and res.rounds[-1].keys() == {"geometric_cost"}
+    assert "raised the alignment cost" in res.reason and "cost" not in res.rounds[-1]
     assert res.rounds[0]["update_deg"] > 1.0  # round 1 found the residual: only the never-worse rule refused it
 
 
@@ -218,6 +218,41 @@ def test_a_refinement_with_a_small_photometric_gain_must_lower_the_geometric_cos
     cfg = F.FineConfig(views=6, width=96, height=72, rounds=2, min_photometric_gain=gain)
     res = F.refine(source, target, start, cfg)
     assert res.refined is refined and (res.T_target_source is start) is not refined
+
+
+@pytest.mark.parametrize("floor,refined", [(0.9, True), (1.05, False)])
+def test_a_round_that_raises_the_geometric_cost_is_judged_at_the_floor_icp_reaches_from_it(self_pair, monkeypatch,
+                                                                                         floor, refined):
+    """Hard-plain seed 1: the renders took the coarse 1.08° towards the truth, but that raised the geometric cost;
+    ICP from there lands lower than the coarse result (0.2764 against 0.2783), and the refinement must count."""
+    from siren_ns.registration import polish
+
+    source, target, T_true = self_pair
+    start = _perturbed(source, target, T_true, 3.0, 0.02)
+    polished = []
+
+    def polish_to_truth(src, tgt, T, ext, cfg):
+        polished.append(T)
+        return polish.PolishResult(T_true, True, 1.1, floor)
+
+    def geometric_cost(nn, points, T, distance):  # the coarse result 1.0; the truth `floor`; elsewhere raised
+        if T is start:
+            return 1.0
+        return floor if torch.allclose(T.matrix(), T_true.matrix()) else 1.1
+
+    monkeypatch.setattr(F, "polish_icp", polish_to_truth)
+    monkeypatch.setattr(polish, "alignment_cost", geometric_cost)
+    renders = []
+    render_map = F.render_map
+    monkeypatch.setattr(F, "render_map", lambda *a, **k: renders.append(1) or render_map(*a, **k))
+    res = F.refine(source, target, start, F.FineConfig(views=6, width=96, height=72, rounds=2))
+    assert polished and rotation_error_deg(polished[0].R, T_true.R) < 1.0  # round 1's own estimate, near the truth
+    assert res.refined is refined
+    if refined:
+        assert res.rounds[1].get("polished_before_judging") and res.T_target_source.matrix().allclose(T_true.matrix())
+    else:
+        assert res.T_target_source is start and len(renders) == 2 and "cost" not in res.rounds[-1]
+        assert res.rounds[-1]["geometric_cost_after_polish"] == floor
 
 
 def test_fine_stage_keeps_a_transform_it_cannot_confirm(self_pair):

@@ -13,7 +13,8 @@ Correspondences come from dense optical flow (default), SIFT or XFeat + LighterG
 The poses stay fixed in the target frame over the rounds, so the costs are comparable between rounds. Never
 worse: a refinement replaces the coarse transform only if it lowers the photometric cost (the colour difference
 where both maps draw) and does not raise the geometric one (what the coarse stage's ICP lowered); a refined
-transform is then polished by ICP. The renders' agreement at the result (`render_agreement`) is the evidence
+transform is then polished by ICP. A round whose estimate raises the geometric cost is polished first and judged
+there: the renders can move a coarse result out of a shallow basin of that cost into a deeper one. The renders' agreement at the result (`render_agreement`) is the evidence
 the trust decision takes from this stage.
 """
 
@@ -638,12 +639,29 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
     confirmed = False
     stop = "rounds exhausted"
     raised = lambda g, than: g > than * (1 + cfg.geometric_tolerance)  # noqa: E731
+    polished_estimates: list[Sim3] = []
     for k in range(cfg.rounds + 1):
         gcost = geometric_cost(T)
+        polished_first, floor_info = False, {}
+        if k > 0 and raised(gcost, estimates[-1][1]) and raised(gcost, estimates[0][1]) and cfg.polish.enabled:
+            # The renders may have moved the transform into another basin of the geometric cost, whose floor lies no
+            # higher than the coarse result's (on the hard suite that cost is flat over tenths of a degree): judge
+            # the round at that floor, which ICP reaches from there, unless ICP only returns to the last estimate.
+            t = time.perf_counter()
+            pr = polish_icp(src_points, tgt.means.double(), T, ext, cfg.polish)
+            floor = geometric_cost(pr.T_target_source)
+            seconds["polish"] = seconds.get("polish", 0.0) + time.perf_counter() - t
+            moved = _update_size(pr.T_target_source @ estimates[-1][2].inverse(), focus_centre, ext)
+            floor_info = {"geometric_cost_after_polish": floor, "polished_from_last_deg": moved[0],
+                          "polished_from_last_translation": moved[1]}
+            if pr.accepted and floor < estimates[0][1] and (moved[0] > cfg.tolerance_deg or
+                                                             moved[1] > cfg.tolerance_translation):
+                T, gcost, polished_first = pr.T_target_source, floor, True
+                polished_estimates.append(T)
         if k > 0:
             if raised(gcost, estimates[-1][1]) and raised(gcost, estimates[0][1]):
                 # Refused whatever its renders show, and never better than the coarse result: not rendered.
-                rounds.append({"geometric_cost": gcost})
+                rounds.append({"geometric_cost": gcost, **floor_info})
                 stop = f"round {k} raised the alignment cost"
                 break
             progress(f"fine stage: round {k}: re-rendering the source")
@@ -653,6 +671,7 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
         cost, pixels = photometric_cost(t_render, s_render)
         estimates.append((cost, gcost, T, s_render))
         info: dict = {"cost": cost, "geometric_cost": gcost, "pixels": pixels}
+        info.update(floor_info, **({"polished_before_judging": True} if polished_first else {}))
         rounds.append(info)
         if k > 0 and (cost > estimates[-2][0] or raised(gcost, estimates[-2][1])):
             stop = f"round {k} raised the alignment cost"
@@ -720,7 +739,7 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
     better = [e for e in estimates[1:]
               if e[0] < cost_before and (not raised(e[1], gcost_before) if clear(e) else e[1] < gcost_before)]
     best_cost, best_gcost, best_T, s_render = min(better, key=lambda e: e[0]) if better else estimates[0]
-    if best_T is not T_coarse and cfg.polish.enabled:
+    if best_T is not T_coarse and cfg.polish.enabled and not any(best_T is P for P in polished_estimates):
         # ICP on the centres, started at the renders' optimum, can be point-accurate; but two separately trained
         # maps' centres need not coincide (on the stock splatfacto fox pair it took a refined 0.06° to 0.16° and
         # the scale error from 0.01 % to 0.9 %), so it is kept only if the renders agree at least as well.
