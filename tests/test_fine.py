@@ -220,11 +220,12 @@ def test_a_refinement_with_a_small_photometric_gain_must_lower_the_geometric_cos
     assert res.refined is refined and (res.T_target_source is start) is not refined
 
 
-@pytest.mark.parametrize("floor,refined", [(0.9, True), (1.05, False)])
+@pytest.mark.parametrize("floor,refined", [(0.99, True), (0.9995, False), (1.05, False)])
 def test_a_round_that_raises_the_geometric_cost_is_judged_at_the_floor_icp_reaches_from_it(self_pair, monkeypatch,
                                                                                          floor, refined):
-    """Hard-plain seed 1: the renders took the coarse 1.08° towards the truth, but that raised the geometric cost;
-    ICP from there lands lower than the coarse result (0.2764 against 0.2783), and the refinement must count."""
+    """Hard-plain seed 1: the renders took the coarse 1.01° towards the truth, but that raised the geometric cost;
+    ICP from there lands 0.6 % lower than the coarse result, and the refinement must count. A floor within the
+    tolerance (0.2 %) of the coarse cost is no evidence of a deeper basin (hard seeds 1 and 3: 0.02 %)."""
     from siren_ns.registration import polish
 
     source, target, T_true = self_pair

@@ -14,7 +14,8 @@ The poses stay fixed in the target frame over the rounds, so the costs are compa
 worse: a refinement replaces the coarse transform only if it lowers the photometric cost (the colour difference
 where both maps draw) and does not raise the geometric one (what the coarse stage's ICP lowered); a refined
 transform is then polished by ICP. A round whose estimate raises the geometric cost is polished first and judged
-there: the renders can move a coarse result out of a shallow basin of that cost into a deeper one. The renders' agreement at the result (`render_agreement`) is the evidence
+there when that lands clearly lower than the coarse result: the renders can move a coarse result out of a shallow
+basin of that cost into a deeper one. The renders' agreement at the result (`render_agreement`) is the evidence
 the trust decision takes from this stage.
 """
 
@@ -644,9 +645,10 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
         gcost = geometric_cost(T)
         polished_first, floor_info = False, {}
         if k > 0 and raised(gcost, estimates[-1][1]) and raised(gcost, estimates[0][1]) and cfg.polish.enabled:
-            # The renders may have moved the transform into another basin of the geometric cost, whose floor lies no
-            # higher than the coarse result's (on the hard suite that cost is flat over tenths of a degree): judge
-            # the round at that floor, which ICP reaches from there, unless ICP only returns to the last estimate.
+            # The renders may have moved the transform into another basin of the geometric cost (on the hard suite
+            # it is flat over tenths of a degree): judge the round at that basin's floor, which ICP reaches from
+            # there, if it lies clearly below the coarse result's (by more than the tolerance) and ICP does not only
+            # return to the last estimate. Within the tolerance the renders' own bias would decide.
             t = time.perf_counter()
             pr = polish_icp(src_points, tgt.means.double(), T, ext, cfg.polish)
             floor = geometric_cost(pr.T_target_source)
@@ -654,7 +656,7 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
             moved = _update_size(pr.T_target_source @ estimates[-1][2].inverse(), focus_centre, ext)
             floor_info = {"geometric_cost_after_polish": floor, "polished_from_last_deg": moved[0],
                           "polished_from_last_translation": moved[1]}
-            if pr.accepted and floor < estimates[0][1] and (moved[0] > cfg.tolerance_deg or
+            if pr.accepted and raised(estimates[0][1], floor) and (moved[0] > cfg.tolerance_deg or
                                                              moved[1] > cfg.tolerance_translation):
                 T, gcost, polished_first = pr.T_target_source, floor, True
                 polished_estimates.append(T)
