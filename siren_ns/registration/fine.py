@@ -657,7 +657,7 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
             floor_info = {"geometric_cost_after_polish": floor, "polished_from_last_deg": moved[0],
                           "polished_from_last_translation": moved[1]}
             if pr.accepted and raised(estimates[0][1], floor) and (moved[0] > cfg.tolerance_deg or
-                                                             moved[1] > cfg.tolerance_translation):
+                                                                   moved[1] > cfg.tolerance_translation):
                 T, gcost, polished_first = pr.T_target_source, floor, True
                 polished_estimates.append(T)
         if k > 0:
