@@ -27,3 +27,22 @@ def test_script_imports(path, monkeypatch):
         for key in set(os.environ) - set(env):
             del os.environ[key]
         os.environ.update(env)
+
+
+@pytest.mark.parametrize("path", SCRIPTS, ids=[p.name for p in SCRIPTS])
+def test_script_help(path, monkeypatch, capsys):
+    """`--help` prints and exits 0 (bench_fine.py's help once died in argparse on a '%' in a start's name)."""
+    import runpy
+
+    monkeypatch.syspath_prepend(str(path.parent))
+    monkeypatch.setattr(sys, "argv", [str(path), "--help"])
+    env = dict(os.environ)
+    try:
+        with pytest.raises(SystemExit) as exit_info:
+            runpy.run_path(str(path), run_name="__main__")
+    finally:
+        for key in set(os.environ) - set(env):
+            del os.environ[key]
+        os.environ.update(env)
+    assert exit_info.value.code in (0, None)
+    assert "usage" in capsys.readouterr().out.lower()
