@@ -65,8 +65,9 @@ class RegisterConfig:
     fine: bool = True
     """Fine photometric stage after the coarse one: both maps rendered around their overlap, optical flow (or
     SIFT) between the renders, the residual Sim(3), then ICP; the result must be confirmed by the renders to be
-    trusted (--no-fine: coarse only, without that confirmation; on the generated suites coarse only trusted two
-    hard-plain results 1.0° and 1.6° off, and the fine stage takes the second to 0.11°)."""
+    trusted (--no-fine: coarse only, without that confirmation; on the generated suites coarse only trusts a
+    hard-plain result 1.0° off, which the fine stage takes to 0.59°; on a real pair coarse-only SIREN-NR trusted
+    a result 1.4° off, which the fine stage takes to 0.10°)."""
     gt_transform: Optional[Path] = None
     """A ground-truth T_target_source (a transform.json of ours, or a JSON 4x4 matrix or {"matrix": 4x4}), in the
     maps' model frames, or in their data frames under "T_target_source_data_frames": the errors of each stage
