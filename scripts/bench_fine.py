@@ -78,7 +78,8 @@ def main() -> None:
     ap.add_argument("--fox", nargs="*", default=[], help="fox pair folders (scripts/make_fox_pairs.py)")
     ap.add_argument("--solvers", nargs="*", default=["depth", "photometric"],
                     help="fine solvers of the basin rows: depth, photometric, sfm (sfm uses SIFT)")
-    ap.add_argument("--starts", nargs="*", default=list(STARTS), help=f"basin starts, of {list(STARTS)}".replace("%", "%%"))  # argparse formats help with %
+    starts = str(list(STARTS)).replace("%", "%%")  # argparse %-formats help strings ("shift 2 %")
+    ap.add_argument("--starts", nargs="*", default=list(STARTS), help=f"basin starts, of {starts}")
     ap.add_argument("--no-ablation", action="store_true")
     ap.add_argument("--coarse-route", default="auto", help="the coarse route of the basin rows' start (auto, "
                     "semantic: a machine without open3d)")

@@ -3,6 +3,7 @@ someone next runs it. Importing runs no benchmark (each script's work is under `
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import os
 import sys
@@ -13,6 +14,18 @@ import pytest
 SCRIPTS = sorted((Path(__file__).resolve().parents[1] / "scripts").glob("*.py"))
 
 
+@contextlib.contextmanager
+def _environ_restored():
+    """A script may set variables for its own process (train_splatfacto_cpu.py: TORCHDYNAMO_DISABLE)."""
+    env = dict(os.environ)
+    try:
+        yield
+    finally:
+        for key in set(os.environ) - set(env):
+            del os.environ[key]
+        os.environ.update(env)
+
+
 @pytest.mark.parametrize("path", SCRIPTS, ids=[p.name for p in SCRIPTS])
 def test_script_imports(path, monkeypatch):
     monkeypatch.syspath_prepend(str(path.parent))
@@ -20,13 +33,8 @@ def test_script_imports(path, monkeypatch):
     spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     monkeypatch.setitem(sys.modules, name, module)  # dataclasses look their module up there
-    env = dict(os.environ)
-    try:
+    with _environ_restored():
         spec.loader.exec_module(module)
-    finally:  # a script may set variables for its own process (train_splatfacto_cpu.py: TORCHDYNAMO_DISABLE)
-        for key in set(os.environ) - set(env):
-            del os.environ[key]
-        os.environ.update(env)
 
 
 @pytest.mark.parametrize("path", SCRIPTS, ids=[p.name for p in SCRIPTS])
@@ -36,13 +44,7 @@ def test_script_help(path, monkeypatch, capsys):
 
     monkeypatch.syspath_prepend(str(path.parent))
     monkeypatch.setattr(sys, "argv", [str(path), "--help"])
-    env = dict(os.environ)
-    try:
-        with pytest.raises(SystemExit) as exit_info:
-            runpy.run_path(str(path), run_name="__main__")
-    finally:
-        for key in set(os.environ) - set(env):
-            del os.environ[key]
-        os.environ.update(env)
+    with _environ_restored(), pytest.raises(SystemExit) as exit_info:
+        runpy.run_path(str(path), run_name="__main__")
     assert exit_info.value.code in (0, None)
     assert "usage" in capsys.readouterr().out.lower()

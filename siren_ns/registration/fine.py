@@ -640,11 +640,12 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
     confirmed = False
     stop = "rounds exhausted"
     raised = lambda g, than: g > than * (1 + cfg.geometric_tolerance)  # noqa: E731
+    raises_both = lambda g: raised(g, estimates[-1][1]) and raised(g, estimates[0][1])  # the last and the coarse's
     polished_estimates: list[Sim3] = []
     for k in range(cfg.rounds + 1):
         gcost = geometric_cost(T)
-        polished_first, floor_info = False, {}
-        if k > 0 and raised(gcost, estimates[-1][1]) and raised(gcost, estimates[0][1]) and cfg.polish.enabled:
+        floor_info = {}
+        if k > 0 and raises_both(gcost) and cfg.polish.enabled:
             # The renders may have moved the transform into another basin of the geometric cost (on the hard suite
             # it is flat over tenths of a degree): judge the round at that basin's floor, which ICP reaches from
             # there, if it lies clearly below the coarse result's (by more than the tolerance) and ICP does not only
@@ -658,10 +659,10 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
                           "polished_from_last_translation": moved[1]}
             if pr.accepted and raised(estimates[0][1], floor) and (moved[0] > cfg.tolerance_deg or
                                                                    moved[1] > cfg.tolerance_translation):
-                T, gcost, polished_first = pr.T_target_source, floor, True
+                T, gcost, floor_info["polished_before_judging"] = pr.T_target_source, floor, True
                 polished_estimates.append(T)
         if k > 0:
-            if raised(gcost, estimates[-1][1]) and raised(gcost, estimates[0][1]):
+            if raises_both(gcost):
                 # Refused whatever its renders show, and never better than the coarse result: not rendered.
                 rounds.append({"geometric_cost": gcost, **floor_info})
                 stop = f"round {k} raised the alignment cost"
@@ -672,8 +673,7 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
             seconds["render"] += time.perf_counter() - t
         cost, pixels = photometric_cost(t_render, s_render)
         estimates.append((cost, gcost, T, s_render))
-        info: dict = {"cost": cost, "geometric_cost": gcost, "pixels": pixels}
-        info.update(floor_info, **({"polished_before_judging": True} if polished_first else {}))
+        info: dict = {"cost": cost, "geometric_cost": gcost, "pixels": pixels, **floor_info}
         rounds.append(info)
         if k > 0 and (cost > estimates[-2][0] or raised(gcost, estimates[-2][1])):
             stop = f"round {k} raised the alignment cost"
