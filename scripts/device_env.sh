@@ -13,6 +13,19 @@ device_env() {
   # gsplat's JIT build inside the repository's ignored .torch_ext/: a second call on the same warm machine
   # finds it there instead of paying the 2-4 minute build again
   export TORCH_EXTENSIONS_DIR=$PWD/.torch_ext
+  # A fresh machine skips that build when an earlier call's gsplat_cuda.so was carried in .gsplat_so/
+  # (save_gsplat_build below writes it to $OUT): gsplat first tries `from gsplat import csrc`, and this module
+  # loads the carried library under that name. A library that no longer loads (another torch) raises
+  # ImportError there, and gsplat falls back to its JIT build.
+  if [ -f .gsplat_so/gsplat_cuda.so ] && [ ! -f /tmp/site/gsplat/csrc.py ]; then
+    cat > /tmp/site/gsplat/csrc.py <<EOF_SHIM
+import importlib.machinery, importlib.util, sys
+_loader = importlib.machinery.ExtensionFileLoader("gsplat_cuda", "$PWD/.gsplat_so/gsplat_cuda.so")
+_module = importlib.util.module_from_spec(importlib.util.spec_from_loader("gsplat_cuda", _loader))
+_loader.exec_module(_module)
+sys.modules[__name__] = _module
+EOF_SHIM
+  fi
   # splatfacto torch.compiles get_viewmat: should inductor fail here, fall back to eager instead of crashing
   export TORCHDYNAMO_SUPPRESS_ERRORS=1
   if ! python3 -c "import fpsample" 2>/dev/null; then
@@ -38,4 +51,13 @@ train_heldout_fox_pair() {
     grep --line-buffered -v "^I20\|it/s\]"
   cp "$dir"/heldout/pair.json "$OUT/" 2>/dev/null
   echo "pair trained at $(( $(date +%s) - T0 )) s"
+}
+
+# Copies gsplat's JIT-built library to $OUT/gsplat_cuda.so (.xz when large), for a later call to carry in .gsplat_so/.
+save_gsplat_build() {
+  local so=$TORCH_EXTENSIONS_DIR/gsplat_cuda/gsplat_cuda.so
+  [ -f "$so" ] || return 0
+  # files come back from $OUT only under 16 MiB
+  if [ "$(stat -c %s "$so")" -lt 16000000 ]; then cp "$so" "$OUT/"; else xz -T0 -c "$so" > "$OUT/gsplat_cuda.so.xz"; fi
+  ls -la "$OUT"/gsplat_cuda.so*
 }

@@ -4,7 +4,7 @@ that use it run through it."""
 import pytest
 import torch
 
-from siren_ns.registration.neighbours import NearestNeighbours, brute_force_nearest
+from siren_ns.registration.neighbours import NearestNeighbours, brute_force_nearest, grid_nearest
 
 
 def _tree_answer(x, points, max_distance):
@@ -31,6 +31,39 @@ def test_brute_force_nearest_matches_the_kd_tree(chunk):
     assert (j[:50] == torch.arange(50)).all()
 
 
+@pytest.mark.parametrize("max_pairs", [50, None])
+def test_grid_nearest_matches_the_kd_tree(max_pairs):
+    g = torch.Generator().manual_seed(4)
+    # a surface-like set far from the origin, with a dense clump and duplicated points (ties)
+    sheet = torch.rand(3000, 3, generator=g, dtype=torch.float64) * torch.tensor([10.0, 10.0, 0.01]) + 1e4
+    clump = 1e4 + 5 + 0.001 * torch.randn(500, 3, generator=g, dtype=torch.float64)
+    points = torch.cat([sheet, clump, sheet[:20]])
+    x = torch.cat([points[:50] + 1e-9, clump[:30] * 1.0,
+                   torch.rand(600, 3, generator=g, dtype=torch.float64) * 14 + 1e4 - 2])  # many far away
+    for radius in (0.05, 0.3):
+        d, j = grid_nearest(x, points, radius, max_pairs)
+        d_ref, j_ref = _tree_answer(x, points, radius)
+        far = torch.isinf(d_ref)
+        assert 0 < far.sum() < len(x)
+        assert torch.equal(torch.isinf(d), far) and (j[far] == len(points)).all()
+        assert torch.allclose(d[~far], d_ref[~far], rtol=0, atol=1e-12)
+        diff = (j != j_ref) & ~far  # another index only between equally near points
+        assert torch.allclose((x[diff] - points[j[diff]]).norm(dim=-1), d_ref[diff], atol=1e-12)
+
+
+def test_grid_nearest_leaves_a_radius_near_the_set_size_to_brute_force():
+    g = torch.Generator().manual_seed(5)
+    points, x = torch.rand(300, 3, generator=g), torch.rand(40, 3, generator=g)
+    assert grid_nearest(x, points, 2.0) is None
+    assert grid_nearest(x, points, float("inf")) is None
+    assert grid_nearest(x, points, 1e-30) is None  # more cells than int64 keys
+    d, j = NearestNeighbours(points.double())._tree.query(x.double().numpy(), k=1, distance_upper_bound=2.0)
+    nn = NearestNeighbours(points.double())
+    nn._tree = None  # the device path: brute force here
+    d2, j2 = nn.query(x.double(), 2.0)
+    assert torch.allclose(d2, torch.from_numpy(d), atol=1e-12) and torch.equal(j2, torch.from_numpy(j).long())
+
+
 def test_brute_force_nearest_of_an_empty_set_is_inf():
     d, j = brute_force_nearest(torch.zeros(3, 3), torch.zeros(0, 3), 1.0)
     assert torch.isinf(d).all() and (j == 0).all()
@@ -48,7 +81,7 @@ def test_nearest_neighbours_on_the_cpu_is_the_tree():
 
 
 def test_the_polish_on_the_device_path_matches_the_tree(monkeypatch):
-    """polish_icp with the brute-force search (what runs on a GPU) lands where the k-d tree's does."""
+    """polish_icp with the device path's search (the grid, what runs on a GPU) lands where the k-d tree's does."""
     from siren_ns.geometry.sim3 import Sim3
     from siren_ns.registration import neighbours
     from siren_ns.registration.polish import PolishConfig, polish_icp

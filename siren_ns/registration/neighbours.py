@@ -1,7 +1,10 @@
-"""Nearest neighbours of a fixed point set on any torch device: a k-d tree on the CPU, chunked brute force
-elsewhere (a GPU compares 30k × 30k points faster than a tree is built and copied back)."""
+"""Nearest neighbours of a fixed point set on any torch device: a k-d tree on the CPU; elsewhere a grid of
+cells as large as the search radius, or chunked brute force where the radius is near the set's size (a GPU
+compares 30k × 30k points faster than a tree is built and copied back)."""
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
@@ -34,6 +37,68 @@ def brute_force_nearest(x: Tensor, points: Tensor, max_distance: float, chunk: i
     return d_out, j_out
 
 
+def grid_nearest(x: Tensor, points: Tensor, max_distance: float, max_pairs: int | None = None
+                 ) -> tuple[Tensor, Tensor] | None:
+    """`brute_force_nearest`'s answer from a grid of cells of side max_distance: a query's candidates are the
+    points in the 27 cells around its own, which hold every point within max_distance, so the answer is exact
+    (the same distances; ties may pick another index). Compares each query with its neighbourhood instead of
+    the whole set. `max_pairs` candidate pairs at a time (None: from free memory). -> None where the
+    neighbourhoods hold more than a quarter of all N × M pairs (a max_distance near the set's size: brute
+    force is then cheaper) or the grid would not fit int64 keys."""
+    n, m = len(x), len(points)
+    if m == 0 or not math.isfinite(max_distance) or max_distance <= 0:
+        return None
+    p, q = points.double(), x.double()
+    lo = p.min(0).values
+    cells = ((p - lo) / max_distance).floor()
+    top = cells.max(0).values
+    dims = top + 5  # a query's cell is clamped to [-1, top + 1], then shifted by 2: its neighbours stay inside
+    if float(dims.log2().sum()) > 62:
+        return None
+    stride = torch.stack([dims[1] * dims[2], dims[2], torch.ones_like(dims[2])]).long()
+    key_p = ((cells.long() + 2) * stride).sum(1)
+    order = key_p.argsort()
+    keys, counts = torch.unique_consecutive(key_p[order], return_counts=True)
+    starts = counts.cumsum(0) - counts
+    cell_q = torch.minimum(torch.maximum(((q - lo) / max_distance).floor(), torch.full_like(top, -1)), top + 1)
+    key_q = ((cell_q.long() + 2) * stride).sum(1)
+    around = torch.stack(torch.meshgrid(*[torch.arange(-1, 2, device=x.device)] * 3, indexing="ij"), -1)
+    key_n = key_q[:, None] + (around.reshape(27, 3) * stride).sum(1)  # [N, 27]
+    pos = torch.searchsorted(keys, key_n).clamp(max=len(keys) - 1)
+    count = torch.where(keys[pos] == key_n, counts[pos], 0)
+    per_query = count.sum(1)
+    total = int(per_query.sum())
+    if total > n * m // 4:
+        return None
+    d_out = torch.full((n,), float("inf"), dtype=torch.float64, device=x.device)
+    j_out = torch.full((n,), m, dtype=torch.int64, device=x.device)
+    max_pairs = max_pairs or _pairs_fitting(x.device)
+    ends = per_query.cumsum(0).cpu()
+    a = 0
+    while a < n:  # query blocks of at most max_pairs candidates (or one query)
+        b = max(int(torch.searchsorted(ends, int(ends[a - 1]) + max_pairs if a else max_pairs, right=True)), a + 1)
+        cnt = count[a:b].reshape(-1)
+        slot = torch.repeat_interleave(torch.arange(len(cnt), device=x.device), cnt)
+        if len(slot):
+            first = (cnt.cumsum(0) - cnt)[slot]
+            j = order[starts[pos[a:b].reshape(-1)][slot] + torch.arange(len(slot), device=x.device) - first]
+            i = a + slot // 27
+            d = (q[i] - p[j]).norm(dim=1)
+            d_out.scatter_reduce_(0, i, d, "amin")
+            j_out.scatter_reduce_(0, i[d == d_out[i]], j[d == d_out[i]], "amin")
+        a = b
+    far = ~(d_out < max_distance)
+    d_out[far], j_out[far] = float("inf"), m
+    return d_out, j_out
+
+
+def _pairs_fitting(device: torch.device) -> int:
+    """Candidate pairs of one `grid_nearest` block (about 100 bytes each) that fit in a quarter of the free
+    memory."""
+    free = torch.cuda.mem_get_info(device)[0] if device.type == "cuda" else 2 ** 30
+    return int(max(2 ** 16, min(2 ** 26, free // (4 * 100))))
+
+
 def _rows_fitting(device: torch.device, m: int) -> int:
     """Rows of a brute-force block whose [rows, m] distance matrices fit in a quarter of the free memory."""
     free = torch.cuda.mem_get_info(device)[0] if device.type == "cuda" else 2 ** 30
@@ -59,7 +124,8 @@ class NearestNeighbours:
         """x: [N, 3] on the set's device -> (d [N] float64, j [N] int64) there: inf and M where no point lies
         within max_distance."""
         if self._tree is None:
-            return brute_force_nearest(x.to(self.points), self.points, max_distance)
+            x = x.to(self.points)
+            return grid_nearest(x, self.points, max_distance) or brute_force_nearest(x, self.points, max_distance)
         d, j = self._tree.query(x.detach().double().numpy(), k=1, distance_upper_bound=max_distance,
                                 workers=self.workers)
         return torch.from_numpy(d), torch.from_numpy(j).long()
