@@ -85,7 +85,8 @@ def grid_nearest(x: Tensor, points: Tensor, max_distance: float, max_pairs: int 
             i = a + slot // 27
             d = (q[i] - p[j]).norm(dim=1)
             d_out.scatter_reduce_(0, i, d, "amin")
-            j_out.scatter_reduce_(0, i[d == d_out[i]], j[d == d_out[i]], "amin")
+            nearest = d == d_out[i]
+            j_out.scatter_reduce_(0, i[nearest], j[nearest], "amin")
         a = b
     far = ~(d_out < max_distance)
     d_out[far], j_out[far] = float("inf"), m
@@ -125,7 +126,8 @@ class NearestNeighbours:
         within max_distance."""
         if self._tree is None:
             x = x.to(self.points)
-            return grid_nearest(x, self.points, max_distance) or brute_force_nearest(x, self.points, max_distance)
+            found = grid_nearest(x, self.points, max_distance)
+            return found if found is not None else brute_force_nearest(x, self.points, max_distance)
         d, j = self._tree.query(x.detach().double().numpy(), k=1, distance_upper_bound=max_distance,
                                 workers=self.workers)
         return torch.from_numpy(d), torch.from_numpy(j).long()
