@@ -68,6 +68,7 @@ FINE = {
     "semantic, free space at full detail + fine": ("semantic, free space at full detail", FineConfig()),
     "SIREN-NR + fine": ("SIREN-NR", FineConfig()),
     "lifted (auto) + fine": ("lifted (auto)", FineConfig()),
+    "both lifted (auto) + fine": ("both lifted (auto)", FineConfig()),
     "geometric + fine": ("geometric", FineConfig()),
 }
 """Rows with the fine stage: (the coarse row they continue, the fine stage's settings)."""

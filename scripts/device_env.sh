@@ -35,11 +35,13 @@ EOF_SHIM
   fi
 }
 
-# The GPU's name and gsplat's JIT build (minutes on a fresh machine, cached in .torch_ext/), timed from $T0.
+# The GPU's name and gsplat's JIT build (minutes on a fresh machine, cached in .torch_ext/), timed from $T0;
+# a library built here goes to $OUT (save_gsplat_build).
 gpu_ready() {
   nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
   python3 -c "import torch, gsplat; from gsplat.cuda._backend import _C; print('gsplat', gsplat.__version__, 'torch', torch.__version__, 'compiled', _C is not None)" 2>&1 | tail -1
   echo "gsplat ready at $(( $(date +%s) - T0 )) s"
+  save_gsplat_build
 }
 
 # A held-out fox pair trained on the GPU (scripts/make_fox_pairs.py --gpu at images_4) into $1/heldout, reused

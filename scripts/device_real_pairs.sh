@@ -18,7 +18,6 @@ PAIRS=$PWD/bench_out/device_pairs
 main() {
 device_env || return 1
 gpu_ready
-save_gsplat_build
 [ -n "${PARITY:-}" ] && python3 -m pytest -p no:cacheprovider tests/test_gpu_parity.py -q -o addopts="" 2>&1 | tail -4
 [ "$STAGE" != register ] && train_heldout_fox_pair "$PAIRS" "$STEPS"
 [ "$STAGE" = train ] && return 0
