@@ -13,7 +13,7 @@ from siren_ns.bench.pairs import SUITES, make_registration_pair, mirrored
 from siren_ns.geometry.metrics import rotation_error_deg, scale_error_pct, translation_error_pct
 from siren_ns.geometry.quaternions import quat_to_rotmat
 from siren_ns.geometry.sim3 import Sim3
-from siren_ns.registration.closed_form import SIGNED_PERMUTATIONS, resolve_axis_labels, solve_sim3
+from siren_ns.registration.closed_form import SIGNED_PERMUTATIONS, det3, resolve_axis_labels, solve_sim3
 from siren_ns.registration.fuse import FuseConfig, fuse
 from siren_ns.registration.extract import ExtractConfig, match_subset
 from siren_ns.registration.match import MatchConfig, match
@@ -96,6 +96,14 @@ def test_closed_form_fixes_reflections():
     q = p * torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)  # a mirror image: best proper rotation
     _, R, _ = solve_sim3(p[None], q[None])
     assert torch.det(R[0]).item() == pytest.approx(1.0)
+
+
+def test_det3_is_the_determinant():
+    g = torch.Generator().manual_seed(6)
+    A = torch.randn(4, 5, 3, 3, generator=g, dtype=torch.float64)
+    assert torch.allclose(det3(A), torch.linalg.det(A), rtol=1e-12, atol=1e-12)
+    Q = torch.linalg.qr(torch.randn(200, 3, 3, generator=g, dtype=torch.float64))[0]
+    assert torch.equal(det3(Q).sign(), torch.linalg.det(Q).sign())  # the sign solve_sim3 reads
 
 
 def test_axis_labels_resolved_against_the_rotation():

@@ -35,7 +35,7 @@ def solve_sim3(p: Tensor, q: Tensor, w: Tensor | None = None, Hp: Tensor | None 
         M = M + cov_weight * torch.einsum("bn,bnik,bnjk->bij", w, Hq, Hp)  # Σ w Ȟq Ȟpᵀ
         denom = denom + cov_weight * (w * Hp.pow(2).sum((-2, -1))).sum(-1)
     U, S, Vh = torch.linalg.svd(M)
-    d = torch.sign(torch.linalg.det(U @ Vh))
+    d = torch.sign(det3(U @ Vh))
     d = torch.where(d == 0, torch.ones_like(d), d)
     theta = torch.ones_like(S)
     theta[:, 2] = d
@@ -43,6 +43,15 @@ def solve_sim3(p: Tensor, q: Tensor, w: Tensor | None = None, Hp: Tensor | None 
     s = (theta * S).sum(-1) / denom.clamp_min(torch.finfo(p.dtype).tiny)
     t = mu_q - s[:, None] * torch.einsum("bij,bj->bi", R, mu_p)
     return s, R, t
+
+
+def det3(A: Tensor) -> Tensor:
+    """Determinants of [..., 3, 3] matrices by the cofactor rule: element-wise kernels on any device (on a GPU
+    `torch.linalg.det` of a few 3×3 matrices took 1.9 ms a call, most of the ICP polish's solve)."""
+    a, b, c = A[..., 0, 0], A[..., 0, 1], A[..., 0, 2]
+    d, e, f = A[..., 1, 0], A[..., 1, 1], A[..., 1, 2]
+    g, h, i = A[..., 2, 0], A[..., 2, 1], A[..., 2, 2]
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
 def _signed_permutations() -> Tensor:
