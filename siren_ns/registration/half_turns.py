@@ -60,12 +60,11 @@ def correlation_peaks(source_points: Tensor, target_points: Tensor, voxel: float
     g_t = occupancy(tgt, lo_t, voxel, n).sqrt()
     # c[d] = Σ_x g_t[x + d] g_s[x]: source cell x lands on target cell x + d.
     c = torch.fft.irfftn(torch.fft.rfftn(g_t) * torch.fft.rfftn(g_s).conj(), s=n)
-    # Shifts are circular (those below zero wrapped to the end), so a cell's neighbours continue across the seam.
-    local_max = F.pad(c[None, None], (separation,) * 6, mode="circular")
+    local_max = c[None, None]
     for axis in range(3):  # a box's maximum, one axis at a time: the same values for 3·(2s + 1) comparisons a cell
         kernel = [1, 1, 1]
         kernel[axis] = 2 * separation + 1
-        local_max = F.max_pool3d(local_max, kernel, stride=1)
+        local_max = F.max_pool3d(local_max, kernel, stride=1, padding=[k // 2 for k in kernel])
     local_max = local_max[0, 0]
     score = torch.where(c >= local_max, c, torch.zeros_like(c)).flatten()
     top = torch.topk(score, min(k, score.numel()))
