@@ -38,7 +38,7 @@ def test_grid_nearest_matches_the_kd_tree(max_pairs):
     sheet = torch.rand(3000, 3, generator=g, dtype=torch.float64) * torch.tensor([10.0, 10.0, 0.01]) + 1e4
     clump = 1e4 + 5 + 0.001 * torch.randn(500, 3, generator=g, dtype=torch.float64)
     points = torch.cat([sheet, clump, sheet[:20]])
-    x = torch.cat([points[:50] + 1e-9, clump[:30] * 1.0,
+    x = torch.cat([points[:50] + 1e-9, clump[:30],
                    torch.rand(600, 3, generator=g, dtype=torch.float64) * 14 + 1e4 - 2])  # many far away
     for radius in (0.05, 0.3):
         d, j = grid_nearest(x, points, radius, max_pairs)
@@ -57,11 +57,11 @@ def test_grid_nearest_leaves_a_radius_near_the_set_size_to_brute_force():
     assert grid_nearest(x, points, 2.0) is None
     assert grid_nearest(x, points, float("inf")) is None
     assert grid_nearest(x, points, 1e-30) is None  # more cells than int64 keys
-    d, j = NearestNeighbours(points.double())._tree.query(x.double().numpy(), k=1, distance_upper_bound=2.0)
+    d_ref, j_ref = _tree_answer(x.double(), points.double(), 2.0)
     nn = NearestNeighbours(points.double())
     nn._tree = None  # the device path: brute force here
-    d2, j2 = nn.query(x.double(), 2.0)
-    assert torch.allclose(d2, torch.from_numpy(d), atol=1e-12) and torch.equal(j2, torch.from_numpy(j).long())
+    d, j = nn.query(x.double(), 2.0)
+    assert torch.allclose(d, d_ref, atol=1e-12) and torch.equal(j, j_ref)
 
 
 def test_brute_force_nearest_of_an_empty_set_is_inf():
