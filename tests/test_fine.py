@@ -232,7 +232,7 @@ def test_a_round_that_raises_the_geometric_cost_is_judged_at_the_floor_icp_reach
     start = _perturbed(source, target, T_true, 3.0, 0.02)
     polished = []
 
-    def polish_to_truth(src, tgt, T, ext, cfg):
+    def polish_to_truth(src, tgt, T, ext, cfg, **_):
         polished.append(T)
         return polish.PolishResult(T_true, True, 1.1, floor)
 

@@ -651,7 +651,7 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
             # there, if it lies clearly below the coarse result's (by more than the tolerance) and ICP does not only
             # return to the last estimate. Within the tolerance the renders' own bias would decide.
             t = time.perf_counter()
-            pr = polish_icp(src_points, tgt.means.double(), T, ext, cfg.polish)
+            pr = polish_icp(src_points, tgt.means.double(), T, ext, cfg.polish, target=target_nn)
             floor = geometric_cost(pr.T_target_source)
             seconds["polish"] = seconds.get("polish", 0.0) + time.perf_counter() - t
             moved = _update_size(pr.T_target_source @ estimates[-1][2].inverse(), focus_centre, ext)
@@ -746,7 +746,7 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
         # maps' centres need not coincide (on the stock splatfacto fox pair it took a refined 0.06° to 0.16° and
         # the scale error from 0.01 % to 0.9 %), so it is kept only if the renders agree at least as well.
         progress("fine stage: polishing the refined transform with scaled ICP")
-        pr = polish_icp(src_points, tgt.means.double(), best_T, ext, cfg.polish)
+        pr = polish_icp(src_points, tgt.means.double(), best_T, ext, cfg.polish, target=target_nn)
         kept = False
         if pr.accepted:
             t = time.perf_counter()

@@ -5,6 +5,7 @@ compares 30k × 30k points faster than a tree is built and copied back)."""
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -37,20 +38,37 @@ def brute_force_nearest(x: Tensor, points: Tensor, max_distance: float, chunk: i
     return d_out, j_out
 
 
-def grid_nearest(x: Tensor, points: Tensor, max_distance: float, max_pairs: int | None = None
-                 ) -> tuple[Tensor, Tensor] | None:
-    """`brute_force_nearest`'s answer from a grid of cells of side max_distance: a query's candidates are the
-    points in the 27 cells around its own, which hold every point within max_distance, so the answer is exact
-    (the same distances; ties may pick another index). Compares each query with its neighbourhood instead of
-    the whole set. `max_pairs` candidate pairs at a time (None: from free memory). -> None where the
-    neighbourhoods hold more than a quarter of all N × M pairs (a max_distance near the set's size: brute
-    force is then cheaper) or the grid would not fit int64 keys."""
-    n, m = len(x), len(points)
-    if m == 0 or not math.isfinite(max_distance) or max_distance <= 0:
+@dataclass
+class _Grid:
+    """A point set sorted into cubic cells of side `cell` (`grid_nearest`)."""
+
+    points: Tensor
+    """[M, 3] float64."""
+    cell: float
+    lo: Tensor
+    """[3] the set's lower corner."""
+    top: Tensor
+    """[3] the highest cell index per axis (float)."""
+    stride: Tensor
+    """[3] int64 key strides; a cell's key is ((index + 2) · stride).sum()."""
+    order: Tensor
+    """[M] the points sorted by key."""
+    keys: Tensor
+    """[K] the occupied cells' keys, ascending..."""
+    counts: Tensor
+    """...how many points each holds..."""
+    starts: Tensor
+    """...and where its run begins in `order`."""
+
+
+def _grid(points: Tensor, cell: float) -> _Grid | None:
+    """points [M, 3] in cells of side `cell` -> None where the cells would not fit int64 keys (or no grid
+    applies: no points, a cell not finite and positive)."""
+    if len(points) == 0 or not math.isfinite(cell) or cell <= 0:
         return None
-    p, q = points.double(), x.double()
+    p = points.double()
     lo = p.min(0).values
-    cells = ((p - lo) / max_distance).floor()
+    cells = ((p - lo) / cell).floor()
     top = cells.max(0).values
     dims = top + 5  # a query's cell is clamped to [-1, top + 1], then shifted by 2: its neighbours stay inside
     if float(dims.log2().sum()) > 62:
@@ -59,20 +77,25 @@ def grid_nearest(x: Tensor, points: Tensor, max_distance: float, max_pairs: int 
     key_p = ((cells.long() + 2) * stride).sum(1)
     order = key_p.argsort()
     keys, counts = torch.unique_consecutive(key_p[order], return_counts=True)
-    starts = counts.cumsum(0) - counts
-    cell_q = torch.minimum(torch.maximum(((q - lo) / max_distance).floor(), torch.full_like(top, -1)), top + 1)
-    key_q = ((cell_q.long() + 2) * stride).sum(1)
+    return _Grid(p, cell, lo, top, stride, order, keys, counts, counts.cumsum(0) - counts)
+
+
+def _grid_query(grid: _Grid, x: Tensor, max_pairs: int | None = None) -> tuple[Tensor, Tensor] | None:
+    """`grid_nearest` of x [N, 3] within the grid's cell size, or None where brute force is cheaper."""
+    p, q, n, m = grid.points, x.double(), len(x), len(grid.points)
+    cell_q = torch.minimum(torch.maximum(((q - grid.lo) / grid.cell).floor(), torch.full_like(grid.top, -1)),
+                           grid.top + 1)
+    key_q = ((cell_q.long() + 2) * grid.stride).sum(1)
     around = torch.stack(torch.meshgrid(*[torch.arange(-1, 2, device=x.device)] * 3, indexing="ij"), -1)
-    key_n = key_q[:, None] + (around.reshape(27, 3) * stride).sum(1)  # [N, 27]
-    pos = torch.searchsorted(keys, key_n).clamp(max=len(keys) - 1)
-    count = torch.where(keys[pos] == key_n, counts[pos], 0)
+    key_n = key_q[:, None] + (around.reshape(27, 3) * grid.stride).sum(1)  # [N, 27]
+    pos = torch.searchsorted(grid.keys, key_n).clamp(max=len(grid.keys) - 1)
+    count = torch.where(grid.keys[pos] == key_n, grid.counts[pos], 0)
     per_query = count.sum(1)
-    total = int(per_query.sum())
-    if total > n * m // 4:
+    if int(per_query.sum()) > n * m // 4:
         return None
     d_out = torch.full((n,), float("inf"), dtype=torch.float64, device=x.device)
     j_out = torch.full((n,), m, dtype=torch.int64, device=x.device)
-    max_pairs = max_pairs or _pairs_fitting(x.device)
+    max_pairs = max_pairs or int(max(2 ** 16, min(2 ** 26, _free_bytes(x.device) // (4 * 100))))  # ~100 B a pair
     ends = per_query.cumsum(0).cpu()
     a = 0
     while a < n:  # query blocks of at most max_pairs candidates (or one query)
@@ -81,29 +104,38 @@ def grid_nearest(x: Tensor, points: Tensor, max_distance: float, max_pairs: int 
         slot = torch.repeat_interleave(torch.arange(len(cnt), device=x.device), cnt)
         if len(slot):
             first = (cnt.cumsum(0) - cnt)[slot]
-            j = order[starts[pos[a:b].reshape(-1)][slot] + torch.arange(len(slot), device=x.device) - first]
+            j = grid.order[grid.starts[pos[a:b].reshape(-1)][slot] + torch.arange(len(slot), device=x.device) - first]
             i = a + slot // 27
             d = (q[i] - p[j]).norm(dim=1)
             d_out.scatter_reduce_(0, i, d, "amin")
             nearest = d == d_out[i]
             j_out.scatter_reduce_(0, i[nearest], j[nearest], "amin")
         a = b
-    far = ~(d_out < max_distance)
+    far = ~(d_out < grid.cell)
     d_out[far], j_out[far] = float("inf"), m
     return d_out, j_out
 
 
-def _pairs_fitting(device: torch.device) -> int:
-    """Candidate pairs of one `grid_nearest` block (about 100 bytes each) that fit in a quarter of the free
-    memory."""
-    free = torch.cuda.mem_get_info(device)[0] if device.type == "cuda" else 2 ** 30
-    return int(max(2 ** 16, min(2 ** 26, free // (4 * 100))))
+def grid_nearest(x: Tensor, points: Tensor, max_distance: float, max_pairs: int | None = None
+                 ) -> tuple[Tensor, Tensor] | None:
+    """`brute_force_nearest`'s answer from a grid of cells of side max_distance: a query's candidates are the
+    points in the 27 cells around its own, which hold every point within max_distance, so the answer is exact
+    (the same distances; ties may pick another index). Compares each query with its neighbourhood instead of
+    the whole set. `max_pairs` candidate pairs at a time (None: from free memory). -> None where the
+    neighbourhoods hold more than a quarter of all N × M pairs (a max_distance near the set's size: brute
+    force is then cheaper) or the grid would not fit int64 keys."""
+    grid = _grid(points, max_distance)
+    return None if grid is None else _grid_query(grid, x, max_pairs)
+
+
+def _free_bytes(device: torch.device) -> int:
+    """Free memory of a CUDA device; 1 GiB elsewhere (the blocks' size on a CPU)."""
+    return torch.cuda.mem_get_info(device)[0] if device.type == "cuda" else 2 ** 30
 
 
 def _rows_fitting(device: torch.device, m: int) -> int:
     """Rows of a brute-force block whose [rows, m] distance matrices fit in a quarter of the free memory."""
-    free = torch.cuda.mem_get_info(device)[0] if device.type == "cuda" else 2 ** 30
-    return int(max(64, min(65536, free // (4 * 8 * max(m, 1)))))
+    return int(max(64, min(65536, _free_bytes(device) // (4 * 8 * max(m, 1)))))
 
 
 class NearestNeighbours:
@@ -116,6 +148,7 @@ class NearestNeighbours:
         self.points = points
         self.workers = workers or torch.get_num_threads()
         self._tree = None
+        self._grids: dict[float, _Grid | None] = {}  # the device path's grid per search radius
         if points.device.type == "cpu":
             from scipy.spatial import cKDTree
 
@@ -126,7 +159,10 @@ class NearestNeighbours:
         within max_distance."""
         if self._tree is None:
             x = x.to(self.points)
-            found = grid_nearest(x, self.points, max_distance)
+            if max_distance not in self._grids:  # the polish's radius shrinks, then stays: a few distinct ones
+                self._grids[max_distance] = _grid(self.points, max_distance)
+            grid = self._grids[max_distance]
+            found = None if grid is None else _grid_query(grid, x)
             return found if found is not None else brute_force_nearest(x, self.points, max_distance)
         d, j = self._tree.query(x.detach().double().numpy(), k=1, distance_upper_bound=max_distance,
                                 workers=self.workers)

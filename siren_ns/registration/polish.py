@@ -50,11 +50,12 @@ def alignment_cost(target: NearestNeighbours, source_points: Tensor, T: Sim3, di
 
 
 def polish_icp(source_points: Tensor, target_points: Tensor, T_init: Sim3, target_extent: float, cfg: PolishConfig,
-               source_features: Tensor | None = None, target_features: Tensor | None = None) -> PolishResult:
+               source_features: Tensor | None = None, target_features: Tensor | None = None,
+               target: NearestNeighbours | None = None) -> PolishResult:
     """source_points: [N, 3], target_points: [M, 3]; features: [N, D], [M, D] unit, or None; all on one device,
-    where the iterations run (float64)."""
+    where the iterations run (float64). target: the caller's search over target_points, if it has one."""
     src, tgt = source_points.double(), target_points.double()
-    target = NearestNeighbours(tgt)
+    target = NearestNeighbours(tgt) if target is None else target
     end = cfg.end_distance * target_extent
     T = T_init
     half = max(cfg.iterations // 2, 1)
