@@ -39,6 +39,7 @@ from siren_ns.registration.polish import PolishConfig, polish_icp
 from siren_ns.registration.ransac import RansacConfig, ransac_sim3
 from siren_ns.registration.verify import box_views, crop_to_box, fill_distance, in_box, overlap_box
 from siren_ns.render import PinholeCameras, render_map
+from siren_ns.render.views_in_parallel import map_views
 from siren_ns.render.cameras import intrinsics, look_at
 from siren_ns.render.view_planning import spread_cameras
 from siren_ns.render.visibility import seen_fraction
@@ -591,8 +592,9 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
 
     progress(f"fine stage: rendering both maps at {len(cams)} poses")
     t = time.perf_counter()
-    t_render = render(tgt)
-    s_render = render_source(T_coarse)
+    with torch.no_grad():  # the two maps at once on a CPU
+        t_render, s_render = map_views(lambda draw: draw(), [lambda: render(tgt), lambda: render_source(T_coarse)],
+                                       cfg.device)
     seconds["render"] = time.perf_counter() - t
 
     # Pose filter: both maps draw enough of the view, and their renders look alike.

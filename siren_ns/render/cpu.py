@@ -14,6 +14,7 @@ plain autograd, so gradients reach means2d, conics, opacities and colours.
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Optional
 
 import torch
@@ -23,6 +24,9 @@ ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.999
 TRANSMITTANCE_MIN = 1e-4
 TILE_SIZE = 16
+# Raised once per process by the first sparse CSR tensor; `_pixel_sums` uses only its stable product with a dense
+# matrix.
+warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state", category=UserWarning)
 OVERDRAW_FOR_VISIBILITY_PASS = 64
 """Candidate pairs per pixel above which `composite` first drops pairs behind saturated pixels."""
 VISIBILITY_CHUNK_PER_PIXEL = 16
@@ -110,20 +114,48 @@ def _pair_alpha(means2d: Tensor, conics: Tensor, opacities: Tensor, g: Tensor, p
     return d, raw, alpha
 
 
-def _pixel_exclusive_cumsum(x: Tensor, pix: Tensor, n_pix: int) -> Tensor:
-    """Exclusive cumulative sum of x [P] (float64) within each pixel's run of sorted `pix` [P] -> [P]."""
-    excl = torch.cumsum(x, 0) - x
-    per_pixel = x.new_zeros(n_pix).index_add_(0, pix, x)
-    before_pixel = torch.cumsum(per_pixel, 0) - per_pixel
-    return excl - before_pixel.index_select(0, pix)
+def _pixel_starts(pix: Tensor, n_pix: int) -> Tensor:
+    """Row pointers of sorted `pix` [P]: pixel p's pairs are [starts[p], starts[p + 1]) -> [n_pix + 1] int64."""
+    return torch.nn.functional.pad(torch.cumsum(torch.bincount(pix, minlength=n_pix), 0), (1, 0))
 
 
-def _pair_weights(means2d: Tensor, conics: Tensor, opacities: Tensor, g: Tensor, pix: Tensor, width: int, height: int):
+def _cumsum_from_zero(x: Tensor) -> Tensor:
+    """[0, x0, x0 + x1, ..., Σx] for x [P] -> [P + 1]."""
+    return torch.nn.functional.pad(torch.cumsum(x, 0), (1, 0))
+
+
+def _pixel_exclusive_cumsum(x: Tensor, pix: Tensor, starts: Tensor) -> Tensor:
+    """Exclusive cumulative sum of x [P] (float64) within each pixel's run of sorted `pix` [P] (`_pixel_starts`)
+    -> [P]."""
+    c = _cumsum_from_zero(x)
+    return c[:-1] - c.index_select(0, starts.index_select(0, pix))
+
+
+def _pixel_sums(values: Tensor, g: Tensor, w: Tensor, starts: Tensor) -> Tensor:
+    """Σ over each pixel's pairs of w · values[g]: values [N, D], g, w [P] sorted by pixel -> [n_pix, D].
+    On a CPU as a sparse (pixel × Gaussian) CSR product, in pair order like the scatter it replaces (the fine
+    stage's 320×240 views, 2 cores: 12 → 4 ms for 2M pairs)."""
+    n_pix = len(starts) - 1
+    if values.device.type != "cpu":
+        return values.new_zeros(n_pix, values.shape[-1]).index_add_(0, _pixel_ids(starts, len(g)),
+                                                                      w[:, None] * values.index_select(0, g))
+    weights = torch.sparse_csr_tensor(starts, g, w, size=(n_pix, len(values)), check_invariants=False)
+    return weights @ values
+
+
+def _pixel_ids(starts: Tensor, total: int) -> Tensor:
+    """Each pair's pixel from the row pointers -> [total]."""
+    return torch.repeat_interleave(torch.arange(len(starts) - 1, device=starts.device), starts.diff(),
+                                   output_size=total)
+
+
+def _pair_weights(means2d: Tensor, conics: Tensor, opacities: Tensor, g: Tensor, pix: Tensor, starts: Tensor,
+                  width: int):
     """`_pair_alpha`'s (d, raw, alpha), the transmittance T before each pair and its blending weight w = α T (0 from
     the pair that would take T below 1e-4 on) [P]; pairs sorted by pixel, depth-ordered within each."""
     dt = means2d.dtype
     d, raw, alpha = _pair_alpha(means2d, conics, opacities, g, pix, width)
-    T = torch.exp(_pixel_exclusive_cumsum(torch.log1p(-alpha.to(torch.float64)), pix, height * width)).to(dt)
+    T = torch.exp(_pixel_exclusive_cumsum(torch.log1p(-alpha.to(torch.float64)), pix, starts)).to(dt)
     w = torch.where(T * (1 - alpha) > TRANSMITTANCE_MIN, alpha * T, torch.zeros((), dtype=dt))
     return d, raw, alpha, T, w
 
@@ -160,7 +192,7 @@ def _contributing_pairs(means2d, conics, opacities, rows, width: int, height: in
         pix, order = _sort_by_pixel(pix, n_pix)
         g, alpha = g.index_select(0, order), alpha.index_select(0, order)
         log1m = torch.log1p(-alpha.to(torch.float64))
-        T = torch.exp(log_T.index_select(0, pix) + _pixel_exclusive_cumsum(log1m, pix, n_pix))
+        T = torch.exp(log_T.index_select(0, pix) + _pixel_exclusive_cumsum(log1m, pix, _pixel_starts(pix, n_pix)))
         alive = T * (1 - alpha) > TRANSMITTANCE_MIN
         done[pix[~alive]] = True
         log_T.index_add_(0, pix[alive], log1m[alive])
@@ -182,20 +214,19 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means2d, conics, opacities, values, g, pix, width, height, absgrad_buf):
-        dt = means2d.dtype
-        image = values.new_zeros((height * width, values.shape[-1]))
-        acc = values.new_zeros(height * width)
         if g.numel() == 0:
             ctx.empty = True
             ctx.save_for_backward(means2d, conics, opacities, values)
-            return image, acc
+            return values.new_zeros((height * width, values.shape[-1])), values.new_zeros(height * width)
         ctx.empty = False
-        d, raw, alpha, T, w = _pair_weights(means2d, conics, opacities, g, pix, width, height)
-        image.index_add_(0, pix, w[:, None] * values.index_select(0, g))
-        acc.index_add_(0, pix, w)
+        starts = _pixel_starts(pix, height * width)
+        d, raw, alpha, T, w = _pair_weights(means2d, conics, opacities, g, pix, starts, width)
+        # One product gives the image and, from a column of ones, the accumulated alpha.
+        summed = _pixel_sums(torch.cat((values, values.new_ones(len(values), 1)), 1), g, w, starts)
+        image, acc = summed[:, :-1], summed[:, -1]
         # dα/dσ and dα/do vanish where alpha was clamped or rejected.
         live = (alpha > 0) & (raw < ALPHA_MAX)
-        ctx.save_for_backward(means2d, conics, opacities, values, g, pix, d, alpha, T, w, live)
+        ctx.save_for_backward(means2d, conics, opacities, values, g, pix, starts, d, alpha, T, w, live)
         ctx.absgrad_buf = absgrad_buf
         return image, acc
 
@@ -203,15 +234,12 @@ class _Composite(torch.autograd.Function):
     def backward(ctx, d_image, d_acc):
         if ctx.empty:
             return tuple(torch.zeros_like(t) for t in ctx.saved_tensors) + (None,) * 5
-        means2d, conics, opacities, values, g, pix, d, alpha, T, w, live = ctx.saved_tensors
+        means2d, conics, opacities, values, g, pix, starts, d, alpha, T, w, live = ctx.saved_tensors
         dI = d_image.index_select(0, pix)  # [P, D]
         e = (dI * values.index_select(0, g)).sum(-1) + d_acc.index_select(0, pix)
-        ew = (e * w).to(torch.float64)
-        # Σ_{k>i} e_k w_k within the pixel: the pixel's total minus the inclusive prefix.
-        n_pix = d_acc.shape[0]
-        incl = _pixel_exclusive_cumsum(ew, pix, n_pix) + ew
-        total = ew.new_zeros(n_pix).index_add_(0, pix, ew).index_select(0, pix)
-        suffix = (total - incl).to(w.dtype)
+        # Σ_{k>i} e_k w_k within the pixel: the running sum at the pixel's end minus the one after i.
+        c = _cumsum_from_zero((e * w).to(torch.float64))
+        suffix = (c.index_select(0, starts.index_select(0, pix + 1)) - c[1:]).to(w.dtype)
         d_alpha = (e * T * (w > 0) - suffix / (1 - alpha)) * live
         # α = o exp(−σ): ∂α/∂o = α/o, ∂α/∂σ = −α.
         c_o = torch.cat((conics, opacities[:, None]), 1).index_select(0, g)
@@ -296,6 +324,6 @@ def blend_weights(means2d: Tensor, conics: Tensor, opacities: Tensor, depths: Te
     Σ over a Gaussian's pairs of w F(pix) is the gradient of Σ_p <F(p), composited(p)> w.r.t. its channels.
     """
     g, pix = _pairs(means2d, conics, opacities, depths, radii, width, height, tile_size, pair_budget)
-    w = _pair_weights(means2d, conics, opacities, g, pix, width, height)[4]
+    w = _pair_weights(means2d, conics, opacities, g, pix, _pixel_starts(pix, width * height), width)[4]
     keep = (w > 0).nonzero().squeeze(-1)
     return g.index_select(0, keep), pix.index_select(0, keep), w.index_select(0, keep)

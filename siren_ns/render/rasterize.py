@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from siren_ns.render import cpu
+from siren_ns.render.views_in_parallel import map_views
 
 Backend = Literal["auto", "gsplat", "torch"]
 
@@ -116,15 +117,18 @@ def rasterize(
     if absgrad and means2d.requires_grad:
         absgrad_buf = torch.zeros_like(means2d, requires_grad=False)
         means2d.absgrad = absgrad_buf
-    rgbs, depth_imgs, alphas, feats = [], [], [], []
-    for c in range(C):
+
+    def one_view(c: int) -> tuple[Tensor, Tensor]:
         chans = [depths[c, :, None]] if depth_only else [colors[c], depths[c, :, None]]
         if features is not None:
             chans.append(features.to(means.dtype))
-        img, acc = cpu.composite(
+        return cpu.composite(
             means2d[c], conics[c], cam_opacities[c], torch.cat(chans, -1), depths[c], radii[c], width, height,
             means2d_absgrad=None if absgrad_buf is None else absgrad_buf[c],
         )
+
+    rgbs, depth_imgs, alphas, feats = [], [], [], []
+    for c, (img, acc) in enumerate(map_views(one_view, range(C), means.device)):
         d = 0 if depth_only else 3  # the depth channel
         if not depth_only:
             rgb = img[..., :3]
