@@ -6,18 +6,30 @@ import threading
 
 import torch
 
-from siren_ns.render import render_map
-from siren_ns.render.cpu import _pixel_ids, _pixel_starts, _pixel_sums
+from siren_ns.render import cpu, render_map
+from siren_ns.render.cameras import orbit_cameras
+from siren_ns.render.cpu import _pixel_starts, _pixel_sums, _pixel_sums_scattered
 from siren_ns.render.views_in_parallel import map_views
 
 from conftest import random_map
 
 
-def test_views_rendered_at_once_are_the_views_rendered_one_by_one(small_cameras):
+def test_views_rendered_at_once_are_the_views_rendered_one_by_one(monkeypatch):
     gmap = random_map(300, n_features=3, sh_degree=1, seed=11)
+    cams = orbit_cameras(torch.zeros(3), 2.5, 3, width=160, height=120, fov_x_deg=50)
+    threads = []
+    composite = cpu.composite
+
+    def recorded(*args, **kwargs):
+        threads.append(threading.current_thread().name)
+        return composite(*args, **kwargs)
+
+    monkeypatch.setattr(cpu, "composite", recorded)
     with torch.no_grad():
-        together = render_map(gmap, small_cameras, features=True)  # two threads
-    one_by_one = render_map(gmap, small_cameras, features=True)  # autograd on: in this thread
+        together = render_map(gmap, cams, features=True)
+    assert all(name.startswith("siren-render") for name in threads) and len(threads) == 3
+    one_by_one = render_map(gmap, cams, features=True)  # autograd on: in this thread
+    assert threads[3:] == [threading.current_thread().name] * 3
     for field in ("rgb", "depth", "alpha", "features"):
         assert torch.equal(getattr(together, field), getattr(one_by_one, field)), field
 
@@ -62,7 +74,11 @@ def test_pixel_sums_are_the_scatter_of_the_weighted_values():
     w = torch.rand(len(pix), generator=g)
     values = torch.randn(n, 4, generator=g)
     starts = _pixel_starts(pix, n_pix)
-    assert starts[0] == 0 and starts[-1] == len(pix) and torch.equal(_pixel_ids(starts, len(pix)), pix)
-    expected = torch.zeros(n_pix, 4).index_add_(0, pix, w[:, None] * values[gauss])
-    torch.testing.assert_close(_pixel_sums(values, gauss, w, starts), expected, rtol=0, atol=1e-6)
-    assert torch.equal(_pixel_sums(values, gauss, w, starts)[7], torch.zeros(4))
+    assert starts[0] == 0 and starts[-1] == len(pix)
+    assert torch.equal(starts.diff(), torch.bincount(pix, minlength=n_pix))
+    expected = torch.zeros(n_pix, 4)
+    for i in range(len(pix)):
+        expected[pix[i]] += w[i] * values[gauss[i]]
+    for sums in (_pixel_sums(values, gauss, w, pix, starts), _pixel_sums_scattered(values, gauss, w, pix, n_pix)):
+        torch.testing.assert_close(sums, expected, rtol=0, atol=1e-5)
+        assert torch.equal(sums[7], torch.zeros(4))

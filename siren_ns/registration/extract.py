@@ -76,8 +76,9 @@ def _auto_pick(a: Tensor, b: Tensor, a_to_b: TopK, cfg: ExtractConfig, g: torch.
     """Best cross-map cosine above the median, then the `keep_fraction` least crowded. -> [len(a)] bool"""
     best = a_to_b.sims[:, 0]
     sample = b[torch.randperm(len(b), generator=g)[:4096]]
-    amb = crowd(a, sample, best, cfg.crowd_margin)
-    amb = torch.where(best >= best.median(), amb, torch.full_like(amb, float("inf")))
+    above = best >= best.median()  # only these can be picked: their crowd alone is measured
+    amb = torch.full_like(best, float("inf"))
+    amb[above] = crowd(a[above], sample, best[above], cfg.crowd_margin)
     order = torch.argsort(amb, stable=True)[: max(1, int(cfg.keep_fraction * len(a)))]
     keep = torch.zeros(len(a), dtype=torch.bool)
     keep[order[torch.isfinite(amb[order])]] = True

@@ -131,22 +131,19 @@ def _pixel_exclusive_cumsum(x: Tensor, pix: Tensor, starts: Tensor) -> Tensor:
     return c[:-1] - c.index_select(0, starts.index_select(0, pix))
 
 
-def _pixel_sums(values: Tensor, g: Tensor, w: Tensor, starts: Tensor) -> Tensor:
-    """Σ over each pixel's pairs of w · values[g]: values [N, D], g, w [P] sorted by pixel -> [n_pix, D].
-    On a CPU as a sparse (pixel × Gaussian) CSR product, in pair order like the scatter it replaces (the fine
-    stage's 320×240 views, 2 cores: 12 → 4 ms for 2M pairs)."""
+def _pixel_sums(values: Tensor, g: Tensor, w: Tensor, pix: Tensor, starts: Tensor) -> Tensor:
+    """Σ over each pixel's pairs of w · values[g]: values [N, D]; g, w, pix [P] sorted by pixel -> [n_pix, D].
+    On a CPU as a sparse (pixel × Gaussian) CSR product, which sums in pair order like a scatter but several
+    times faster (2M pairs of 4 channels, 2 cores: 3.5 ms against 16 ms); a scatter elsewhere."""
     n_pix = len(starts) - 1
     if values.device.type != "cpu":
-        return values.new_zeros(n_pix, values.shape[-1]).index_add_(0, _pixel_ids(starts, len(g)),
-                                                                      w[:, None] * values.index_select(0, g))
+        return _pixel_sums_scattered(values, g, w, pix, n_pix)
     weights = torch.sparse_csr_tensor(starts, g, w, size=(n_pix, len(values)), check_invariants=False)
     return weights @ values
 
 
-def _pixel_ids(starts: Tensor, total: int) -> Tensor:
-    """Each pair's pixel from the row pointers -> [total]."""
-    return torch.repeat_interleave(torch.arange(len(starts) - 1, device=starts.device), starts.diff(),
-                                   output_size=total)
+def _pixel_sums_scattered(values: Tensor, g: Tensor, w: Tensor, pix: Tensor, n_pix: int) -> Tensor:
+    return values.new_zeros(n_pix, values.shape[-1]).index_add_(0, pix, w[:, None] * values.index_select(0, g))
 
 
 def _pair_weights(means2d: Tensor, conics: Tensor, opacities: Tensor, g: Tensor, pix: Tensor, starts: Tensor,
@@ -222,7 +219,7 @@ class _Composite(torch.autograd.Function):
         starts = _pixel_starts(pix, height * width)
         d, raw, alpha, T, w = _pair_weights(means2d, conics, opacities, g, pix, starts, width)
         # One product gives the image and, from a column of ones, the accumulated alpha.
-        summed = _pixel_sums(torch.cat((values, values.new_ones(len(values), 1)), 1), g, w, starts)
+        summed = _pixel_sums(torch.cat((values, values.new_ones(len(values), 1)), 1), g, w, pix, starts)
         image, acc = summed[:, :-1], summed[:, -1]
         # dα/dσ and dα/do vanish where alpha was clamped or rejected.
         live = (alpha > 0) & (raw < ALPHA_MAX)

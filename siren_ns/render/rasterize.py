@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from siren_ns.render import cpu
-from siren_ns.render.views_in_parallel import map_views
+from siren_ns.render.views_in_parallel import MIN_PIXELS, map_views
 
 Backend = Literal["auto", "gsplat", "torch"]
 
@@ -128,7 +128,8 @@ def rasterize(
         )
 
     rgbs, depth_imgs, alphas, feats = [], [], [], []
-    for c, (img, acc) in enumerate(map_views(one_view, range(C), means.device)):
+    big = width * height >= MIN_PIXELS
+    for c, (img, acc) in enumerate(map_views(one_view, range(C), means.device) if big else map(one_view, range(C))):
         d = 0 if depth_only else 3  # the depth channel
         if not depth_only:
             rgb = img[..., :3]

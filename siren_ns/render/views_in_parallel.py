@@ -1,9 +1,10 @@
 """Independent CPU renders two at a time.
 
-The pure-torch compositor's gathers, scatters and sorts use the cores only in part, so two views composited at
-once in two threads finish sooner than one after the other: the fine stage's 24 views of 320×240 on 2 cores,
-2.4–2.9 s → 1.7–1.8 s, and the free-space checks' 32 views of 128×96, 0.79–0.84 s → 0.57–0.61 s (three or four
-threads were no faster). Each view's result is the one a sequential loop gives, bit for bit.
+Part of the pure-torch compositor's work (gathers, sorts, scatters) leaves a core idle, so two views composited
+at once in two threads finish sooner than one after the other: the fine stage's two maps at 12 views of
+320×240 each (the demo pair, 2 cores, 6 interleaved runs), 2.1–2.6 s one view after the other, 1.9–2.2 s with
+a render's views two at a time, 1.9–2.1 s with the two maps at once. Small views gain nothing (the free-space
+checks' 128×96), so those stay sequential. Each view's result is the one a sequential loop gives, bit for bit.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ import torch
 
 VIEWS_AT_ONCE = 2
 """Views composited at the same time on a CPU."""
+MIN_PIXELS = 160 * 120
+"""Views smaller than this are not worth a thread."""
 
 T = TypeVar("T")
 R = TypeVar("R")

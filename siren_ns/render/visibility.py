@@ -12,7 +12,6 @@ from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.render.cameras import PinholeCameras
 from siren_ns.render.rasterize import render_map
-from siren_ns.render.views_in_parallel import map_views
 
 
 @dataclass
@@ -35,8 +34,8 @@ def depth_buffers(gmap: GaussianMap, c2w: Tensor, K: Tensor, sizes: Tensor, max_
     c2w: [C, 4, 4], K: [C, 3, 3], sizes: [C, 2] (width, height), each camera its own size.
     """
     gmap = gmap.to(device)
-
-    def one_view(i: int) -> tuple[Tensor, Tensor]:
+    Ks, depths = [], []
+    for i in range(len(c2w)):
         w, h = (int(v) for v in sizes[i])
         f = min(1.0, max_side / max(w, h))
         bw, bh = max(1, round(w * f)), max(1, round(h * f))
@@ -44,15 +43,13 @@ def depth_buffers(gmap: GaussianMap, c2w: Tensor, K: Tensor, sizes: Tensor, max_
         Ki[0] *= bw / w
         Ki[1] *= bh / h
         cam = PinholeCameras(c2w[i:i + 1].float(), Ki[None].float(), bw, bh)
-        out = render_map(gmap, cam.to(device), depth_only=True)
+        with torch.no_grad():
+            out = render_map(gmap, cam.to(device), depth_only=True)
         d = out.depth[0, ..., 0].cpu()
-        return Ki, torch.where(out.alpha[0, ..., 0].cpu() >= min_alpha, d, torch.full_like(d, float("inf")))
-
-    with torch.no_grad():
-        views = map_views(one_view, range(len(c2w)), gmap.device)
-    Ks = [Ki for Ki, _ in views]
+        depths.append(torch.where(out.alpha[0, ..., 0].cpu() >= min_alpha, d, torch.full_like(d, float("inf"))))
+        Ks.append(Ki)
     return DepthBuffers(c2w.double().cpu(), torch.stack(Ks) if Ks else torch.zeros(0, 3, 3, dtype=torch.float64),
-                        [d for _, d in views])
+                        depths)
 
 
 def project_into(points: Tensor, c2w: Tensor, K: Tensor, width: int, height: int) -> tuple[Tensor, Tensor, Tensor]:
