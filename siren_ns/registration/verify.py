@@ -17,6 +17,7 @@ from torch import Tensor
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.render import render_map
+from siren_ns.render.views_in_parallel import map_views
 from siren_ns.render.cameras import PinholeCameras, intrinsics, ring_cameras, surface_points
 from siren_ns.render.level_of_detail import merge_in_voxels, nearest_pixel_width
 from siren_ns.render.view_planning import plan_views, principal_frame
@@ -272,9 +273,10 @@ def free_space_violations(source: GaussianMap, target: GaussianMap, T_target_sou
     ('source', 'target'), filled on first use: pass the same one for every transform between the same two maps
     (and config) so that each map is rendered once."""
     seen = {} if seen is None else seen
-    for key, m in (("source", source), ("target", target)):
-        if key not in seen:
-            seen[key] = seen_space(m, cfg, device)
+    missing = [(key, m) for key, m in (("source", source), ("target", target)) if key not in seen]
+    with torch.no_grad():  # the two maps at once on a CPU (the demo pair: 1.36 → 1.14 s)
+        seen.update(zip((key for key, _ in missing),
+                        map_views(lambda km: seen_space(km[1], cfg, device), missing, device)))
     src, tgt = seen["source"], seen["target"]
     if len(tgt.centres) < 10 or len(src.centres) < 10:
         return float("nan")

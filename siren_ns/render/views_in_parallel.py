@@ -3,8 +3,9 @@
 Part of the pure-torch compositor's work (gathers, sorts, scatters) leaves a core idle, so two views composited
 at once in two threads finish sooner than one after the other: the fine stage's two maps at 12 views of
 320×240 each (the demo pair, 2 cores, 6 interleaved runs), 2.1–2.6 s one view after the other, 1.9–2.2 s with
-a render's views two at a time, 1.9–2.1 s with the two maps at once. Small views gain nothing (the free-space
-checks' 128×96), so those stay sequential. Each view's result is the one a sequential loop gives, bit for bit.
+a render's views two at a time, 1.9–2.1 s with the two maps at once. Small views gain less: the free-space
+checks' 16 views of 128×96 a map, 1.36 s → 1.14 s for the demo's two maps at once (median of 7), nothing for
+one map's views two at a time. Each view's result is the one a sequential loop gives, bit for bit.
 """
 
 from __future__ import annotations
