@@ -338,3 +338,10 @@ def test_maps_with_a_background_shell_register_by_their_content_and_fuse_whole(m
     assert doc["pairs"][0]["counts"]["gaussians"] == {"source": content[1]["kept"], "target": content[0]["kept"]}
     fused = read_map(tmp_path / "out" / "fused.ply")
     assert len(fused) == len(a) + len(b) - doc["fused"]["duplicates_dropped"]  # the shells are fused too
+
+
+def test_writing_the_run_prints_no_deprecation_of_nerfstudios_imports():
+    # nerfstudio's camera_utils uses torch.jit.script, deprecated by torch: ns-siren-register printed the warning.
+    code = "import siren_ns.method.run_format, siren_ns.method.config"
+    done = subprocess.run([sys.executable, "-W", "error::FutureWarning", "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]

@@ -39,10 +39,10 @@ from siren_ns.registration.polish import PolishConfig, polish_icp
 from siren_ns.registration.ransac import RansacConfig, ransac_sim3
 from siren_ns.registration.verify import box_views, crop_to_box, fill_distance, in_box, overlap_box
 from siren_ns.render import PinholeCameras, render_map
-from siren_ns.render.views_in_parallel import map_views
 from siren_ns.render.cameras import intrinsics, look_at
 from siren_ns.render.view_planning import spread_cameras
 from siren_ns.render.visibility import seen_fraction
+from siren_ns.render.views_in_parallel import map_views
 
 
 @dataclass

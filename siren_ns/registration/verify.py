@@ -17,11 +17,11 @@ from torch import Tensor
 from siren_ns.gaussians import GaussianMap
 from siren_ns.geometry.sim3 import Sim3
 from siren_ns.render import render_map
-from siren_ns.render.views_in_parallel import map_views
 from siren_ns.render.cameras import PinholeCameras, intrinsics, ring_cameras, surface_points
 from siren_ns.render.level_of_detail import merge_in_voxels, nearest_pixel_width
 from siren_ns.render.view_planning import plan_views, principal_frame
 from siren_ns.render.visibility import DepthBuffers, depth_buffers, project_into
+from siren_ns.render.views_in_parallel import map_views
 
 
 @dataclass
