@@ -143,6 +143,7 @@ def _pixel_sums(values: Tensor, g: Tensor, w: Tensor, pix: Tensor, starts: Tenso
 
 
 def _pixel_sums_scattered(values: Tensor, g: Tensor, w: Tensor, pix: Tensor, n_pix: int) -> Tensor:
+    """`_pixel_sums` by a scatter, in any order of the pairs -> [n_pix, D]."""
     return values.new_zeros(n_pix, values.shape[-1]).index_add_(0, pix, w[:, None] * values.index_select(0, g))
 
 

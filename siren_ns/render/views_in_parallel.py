@@ -19,20 +19,18 @@ import torch
 VIEWS_AT_ONCE = 2
 """Views composited at the same time on a CPU."""
 MIN_PIXELS = 160 * 120
-"""Views smaller than this are not worth a thread."""
+"""A render's views smaller than this run one after the other: one such view is not worth a thread."""
 
 T = TypeVar("T")
 R = TypeVar("R")
-
-
-_worker = threading.local()
+_worker = threading.local()  # .busy: this thread is one of map_views' workers
 
 
 def map_views(fn: Callable[[T], R], items: Sequence[T], device: torch.device | str) -> list[R]:
-    """[fn(x) for x in items], `VIEWS_AT_ONCE` at a time where that pays: on a CPU, with autograd off, for more
-    than one item, and not already inside a worker (a map's views, each map in a worker: its views then run one
-    after the other). Autograd stays sequential (its graph is built per thread; training renders one view a
-    step). The workers run without autograd too: grad mode is per thread."""
+    """[fn(x) for x in items], `VIEWS_AT_ONCE` at a time on a CPU with autograd off, for more than one item and
+    not already inside a worker (two maps, each in a worker: each map's views then run one after the other).
+    Autograd stays sequential: its graph is built per thread, and training renders one view a step. The workers
+    run without autograd too, since grad mode is per thread."""
     if (len(items) < 2 or torch.device(device).type != "cpu" or torch.is_grad_enabled()
             or getattr(_worker, "busy", False)):
         return [fn(x) for x in items]
