@@ -587,14 +587,13 @@ def refine(source: GaussianMap, target: GaussianMap, T_coarse: Sim3, cfg: FineCo
             out = render_map(gmap.to(cfg.device), cams.to(cfg.device))
         return _Renders(out.rgb.cpu(), out.depth.cpu(), out.alpha.cpu())
 
-    def render_source(T: Sim3) -> _Renders:
-        return render(opaque(crop_to_box(source, centre, R, lo, hi, T)))
+    source_in_box = lambda T: opaque(crop_to_box(source, centre, R, lo, hi, T))  # noqa: E731
+    render_source = lambda T: render(source_in_box(T))  # noqa: E731
 
     progress(f"fine stage: rendering both maps at {len(cams)} poses")
     t = time.perf_counter()
     with torch.no_grad():  # the two maps at once on a CPU
-        t_render, s_render = map_views(lambda draw: draw(), [lambda: render(tgt), lambda: render_source(T_coarse)],
-                                       cfg.device)
+        t_render, s_render = map_views(render, [tgt, source_in_box(T_coarse)], cfg.device)
     seconds["render"] = time.perf_counter() - t
 
     # Pose filter: both maps draw enough of the view, and their renders look alike.

@@ -273,10 +273,10 @@ def free_space_violations(source: GaussianMap, target: GaussianMap, T_target_sou
     ('source', 'target'), filled on first use: pass the same one for every transform between the same two maps
     (and config) so that each map is rendered once."""
     seen = {} if seen is None else seen
-    missing = [(key, m) for key, m in (("source", source), ("target", target)) if key not in seen]
+    maps = {"source": source, "target": target}
+    missing = [key for key in maps if key not in seen]
     with torch.no_grad():  # the two maps at once on a CPU (the demo pair: 1.36 → 1.14 s)
-        seen.update(zip((key for key, _ in missing),
-                        map_views(lambda km: seen_space(km[1], cfg, device), missing, device)))
+        seen.update(zip(missing, map_views(lambda key: seen_space(maps[key], cfg, device), missing, device)))
     src, tgt = seen["source"], seen["target"]
     if len(tgt.centres) < 10 or len(src.centres) < 10:
         return float("nan")
