@@ -52,6 +52,21 @@ def test_composite_matches_reference_values_and_gradients(seed, pair_budget, sma
         torch.testing.assert_close(ours.grad / scale, ref.grad / scale, atol=2e-4, rtol=1e-3)
 
 
+def test_composite_without_autograd_gives_the_same_image(small_cameras):
+    # Without autograd the compositor skips what only its backward reads; the image must not change.
+    gmap = random_map(60, seed=4, size=0.12)
+    cams = small_cameras[0]
+    radii, means2d, depths, conics = _projected(gmap, cams)
+    g = torch.Generator().manual_seed(4)
+    opac, vals = torch.rand(60, generator=g) * 0.98 + 0.01, torch.rand(60, 4, generator=g)
+    with_grad = composite(means2d.requires_grad_(), conics, opac, vals, depths, radii, cams.width, cams.height)
+    with torch.no_grad():
+        without = composite(means2d, conics, opac, vals, depths, radii, cams.width, cams.height)
+    assert with_grad[0].requires_grad and not without[0].requires_grad
+    for a, b in zip(with_grad, without):
+        assert torch.equal(a.detach(), b)
+
+
 def test_composite_handles_saturation_and_termination():
     # Many opaque Gaussians on one spot: alpha clamps at 0.999 and compositing must stop at T <= 1e-4.
     n = 12

@@ -97,21 +97,24 @@ def _sort_by_pixel(pix: Tensor, n_pix: int) -> tuple[Tensor, Tensor]:
     return sorted_keys.long(), order
 
 
-def _pair_alpha(means2d: Tensor, conics: Tensor, opacities: Tensor, g: Tensor, pix: Tensor, width: int):
-    """Per pair: offset d = mean − pixel centre [P, 2], unclamped o·exp(−σ) [P], and alpha [P]
-    (clamped at 0.999, zero where σ < 0 or alpha < 1/255)."""
+def _pair_alpha(means2d: Tensor, conics: Tensor, opacities: Tensor, g: Tensor, pix: Tensor, width: int, n_pix: int,
+                offsets: bool = True):
+    """Per pair: offset d = mean − pixel centre [P, 2] (None unless `offsets`), unclamped o·exp(−σ) [P], and alpha
+    [P] (clamped at 0.999, zero where σ < 0 or alpha < 1/255). n_pix: the image's pixels (pix < n_pix)."""
     dt = means2d.dtype
-    # One gather of a [N, 6] table is cheaper than three of its parts.
-    per_pair = torch.cat((means2d, conics, opacities[:, None]), 1).index_select(0, g)
-    px = torch.remainder(pix, width).to(dt)
-    py = torch.div(pix, width, rounding_mode="floor").to(dt)
-    d = torch.stack((per_pair[:, 0] - px - 0.5, per_pair[:, 1] - py - 0.5), -1)
-    dx, dy = d[:, 0], d[:, 1]
-    sigma = 0.5 * (per_pair[:, 2] * dx * dx + per_pair[:, 4] * dy * dy) + per_pair[:, 3] * dx * dy
-    raw = per_pair[:, 5] * torch.exp(-sigma)
+    # One gather into contiguous rows: per-pair columns of a [P, 6] gather are strided, and elementwise ops on
+    # strided operands run unvectorised (a 320×240 view's 1M pairs, 2 cores: 47 → 34 ms for this function).
+    mx, my, a, b, c, o = torch.cat((means2d, conics, opacities[:, None]), 1).T.index_select(1, g)
+    # The pixel centres as a gather from per-pixel tables: int64 division per pair costs twice as much.
+    index = torch.arange(n_pix, device=pix.device)
+    px = torch.remainder(index, width).to(dt).index_select(0, pix)
+    py = torch.div(index, width, rounding_mode="floor").to(dt).index_select(0, pix)
+    dx, dy = mx - px - 0.5, my - py - 0.5
+    sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy
+    raw = o * torch.exp(-sigma)
     alpha = torch.clamp_max(raw, ALPHA_MAX)
     alpha = torch.where((sigma >= 0) & (alpha >= ALPHA_MIN), alpha, torch.zeros((), dtype=dt))
-    return d, raw, alpha
+    return (torch.stack((dx, dy), -1) if offsets else None), raw, alpha
 
 
 def _pixel_starts(pix: Tensor, n_pix: int) -> Tensor:
@@ -121,14 +124,18 @@ def _pixel_starts(pix: Tensor, n_pix: int) -> Tensor:
 
 def _cumsum_from_zero(x: Tensor) -> Tensor:
     """[0, x0, x0 + x1, ..., Σx] for x [P] -> [P + 1]."""
-    return torch.nn.functional.pad(torch.cumsum(x, 0), (1, 0))
+    c = x.new_empty(len(x) + 1)
+    c[0] = 0
+    torch.cumsum(x, 0, out=c[1:])
+    return c
 
 
 def _pixel_exclusive_cumsum(x: Tensor, pix: Tensor, starts: Tensor) -> Tensor:
     """Exclusive cumulative sum of x [P] (float64) within each pixel's run of sorted `pix` [P] (`_pixel_starts`)
     -> [P]."""
     c = _cumsum_from_zero(x)
-    return c[:-1] - c.index_select(0, starts.index_select(0, pix))
+    # Each pixel's running sum at its first pair, gathered per pixel and then per pair: one gather of P, not two.
+    return c[:-1] - c.index_select(0, starts[:-1]).index_select(0, pix)
 
 
 def _pixel_sums(values: Tensor, g: Tensor, w: Tensor, pix: Tensor, starts: Tensor) -> Tensor:
@@ -148,11 +155,11 @@ def _pixel_sums_scattered(values: Tensor, g: Tensor, w: Tensor, pix: Tensor, n_p
 
 
 def _pair_weights(means2d: Tensor, conics: Tensor, opacities: Tensor, g: Tensor, pix: Tensor, starts: Tensor,
-                  width: int):
+                  width: int, offsets: bool = True):
     """`_pair_alpha`'s (d, raw, alpha), the transmittance T before each pair and its blending weight w = α T (0 from
     the pair that would take T below 1e-4 on) [P]; pairs sorted by pixel, depth-ordered within each."""
     dt = means2d.dtype
-    d, raw, alpha = _pair_alpha(means2d, conics, opacities, g, pix, width)
+    d, raw, alpha = _pair_alpha(means2d, conics, opacities, g, pix, width, len(starts) - 1, offsets)
     T = torch.exp(_pixel_exclusive_cumsum(torch.log1p(-alpha.to(torch.float64)), pix, starts)).to(dt)
     w = torch.where(T * (1 - alpha) > TRANSMITTANCE_MIN, alpha * T, torch.zeros((), dtype=dt))
     return d, raw, alpha, T, w
@@ -184,7 +191,7 @@ def _contributing_pairs(means2d, conics, opacities, rows, width: int, height: in
         lo = cx0.clamp(0, width)
         live_row = (cn > 0) & (open_cs[cy, (lo + cn).clamp_max(width)] - open_cs[cy, lo] > 0)
         g, pix = _expand_rows(cg[live_row], cy[live_row], cx0[live_row], cn[live_row], width)
-        _, _, alpha = _pair_alpha(means2d, conics, opacities, g, pix, width)
+        _, _, alpha = _pair_alpha(means2d, conics, opacities, g, pix, width, n_pix, offsets=False)
         ok = ((alpha > 0) & ~done.index_select(0, pix)).nonzero().squeeze(-1)
         g, pix, alpha = g.index_select(0, ok), pix.index_select(0, ok), alpha.index_select(0, ok)
         pix, order = _sort_by_pixel(pix, n_pix)
@@ -218,12 +225,13 @@ class _Composite(torch.autograd.Function):
             return values.new_zeros((height * width, values.shape[-1])), values.new_zeros(height * width)
         ctx.empty = False
         starts = _pixel_starts(pix, height * width)
-        d, raw, alpha, T, w = _pair_weights(means2d, conics, opacities, g, pix, starts, width)
+        grads = any(ctx.needs_input_grad[:4])  # renders without autograd skip what only the backward reads
+        d, raw, alpha, T, w = _pair_weights(means2d, conics, opacities, g, pix, starts, width, offsets=grads)
         # One product gives the image and, from a column of ones, the accumulated alpha.
         summed = _pixel_sums(torch.cat((values, values.new_ones(len(values), 1)), 1), g, w, pix, starts)
         image, acc = summed[:, :-1], summed[:, -1]
         # dα/dσ and dα/do vanish where alpha was clamped or rejected.
-        live = (alpha > 0) & (raw < ALPHA_MAX)
+        live = (alpha > 0) & (raw < ALPHA_MAX) if grads else None
         ctx.save_for_backward(means2d, conics, opacities, values, g, pix, starts, d, alpha, T, w, live)
         ctx.absgrad_buf = absgrad_buf
         return image, acc
@@ -322,6 +330,6 @@ def blend_weights(means2d: Tensor, conics: Tensor, opacities: Tensor, depths: Te
     Σ over a Gaussian's pairs of w F(pix) is the gradient of Σ_p <F(p), composited(p)> w.r.t. its channels.
     """
     g, pix = _pairs(means2d, conics, opacities, depths, radii, width, height, tile_size, pair_budget)
-    w = _pair_weights(means2d, conics, opacities, g, pix, _pixel_starts(pix, width * height), width)[4]
+    w = _pair_weights(means2d, conics, opacities, g, pix, _pixel_starts(pix, width * height), width, offsets=False)[4]
     keep = (w > 0).nonzero().squeeze(-1)
     return g.index_select(0, keep), pix.index_select(0, keep), w.index_select(0, keep)
