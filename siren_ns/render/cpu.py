@@ -103,7 +103,7 @@ def _pair_alpha(means2d: Tensor, conics: Tensor, opacities: Tensor, g: Tensor, p
     [P] (clamped at 0.999, zero where σ < 0 or alpha < 1/255). n_pix: the image's pixels (pix < n_pix)."""
     dt = means2d.dtype
     # One gather into contiguous rows: per-pair columns of a [P, 6] gather are strided, and elementwise ops on
-    # strided operands run unvectorised (a 320×240 view's 1M pairs, 2 cores: 47 → 34 ms for this function).
+    # strided operands run unvectorised (a 320×240 view's 1M pairs, 2 cores: 44 → 34 ms for this function).
     mx, my, a, b, c, o = torch.cat((means2d, conics, opacities[:, None]), 1).T.index_select(1, g)
     # The pixel centres as a gather from per-pixel tables: int64 division per pair costs twice as much.
     index = torch.arange(n_pix, device=pix.device)
