@@ -245,7 +245,7 @@ class _Composite(torch.autograd.Function):
         e = (dI * values.index_select(0, g)).sum(-1) + d_acc.index_select(0, pix)
         # Σ_{k>i} e_k w_k within the pixel: the running sum at the pixel's end minus the one after i.
         c = _cumsum_from_zero((e * w).to(torch.float64))
-        suffix = (c.index_select(0, starts.index_select(0, pix + 1)) - c[1:]).to(w.dtype)
+        suffix = (c.index_select(0, starts[1:]).index_select(0, pix) - c[1:]).to(w.dtype)
         d_alpha = (e * T * (w > 0) - suffix / (1 - alpha)) * live
         # α = o exp(−σ): ∂α/∂o = α/o, ∂α/∂σ = −α.
         c_o = torch.cat((conics, opacities[:, None]), 1).index_select(0, g)
